@@ -1,0 +1,1 @@
+"""The browser operator console (viser)."""

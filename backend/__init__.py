@@ -1,0 +1,1 @@
+"""The backend: perception, control, workflow, safety, recording."""

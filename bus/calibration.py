@@ -1,0 +1,100 @@
+"""Wrist calibration files (``static/calibration/*.json``): the one reader every side uses.
+
+A calibration holds, in metres, with ``T_a_b`` mapping coordinates in ``{b}`` to ``{a}``:
+
+- ``T_f_p``: probe tip ``{p}`` in the robot flange frame (the link named ``robot_flange_link``);
+- ``T_p_cl``: left camera optical frame ``{cl}`` in ``{p}``;
+- ``T_cl_cr``: right camera optical frame ``{cr}`` in ``{cl}``;
+- per-camera stream settings (model, serial, width, height, fps).
+
+Fusion (eq. 2): ``P_b = T_b_p · T_p_cl · (P_cl ∪ T_cl_cr · P_cr)``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+CALIBRATION_DIR = STATIC_DIR / "calibration"
+DEFAULT_CALIBRATION = CALIBRATION_DIR / "default.json"
+
+
+class CalibrationError(ValueError):
+    """A calibration file that cannot be used; the message names the file, the field and the problem."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    T_f_p: np.ndarray
+    T_p_cl: np.ndarray
+    T_cl_cr: np.ndarray
+    flange_link: str
+    cameras: dict[str, dict[str, Any]] = field(default_factory=dict)
+    probe: dict[str, Any] = field(default_factory=dict)
+    source: str = ""
+
+    @property
+    def T_p_cr(self) -> np.ndarray:
+        """Right camera optical frame in {p}, (4, 4)."""
+        return self.T_p_cl @ self.T_cl_cr
+
+    def T_p_c(self, camera_id: str) -> np.ndarray:
+        """Camera ``left`` or ``right`` optical frame in {p}, (4, 4)."""
+        if camera_id == "left":
+            return self.T_p_cl
+        if camera_id == "right":
+            return self.T_p_cr
+        raise CalibrationError(f"camera id {camera_id!r} is not 'left' or 'right'")
+
+
+def _rigid(path: str, name: str, value: Any) -> np.ndarray:
+    try:
+        T = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{path}: {name} is not a 4×4 numeric matrix") from None
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise CalibrationError(f"{path}: {name} must be a finite 4×4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{path}: {name} rotation is not orthonormal with det +1")
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise CalibrationError(f"{path}: {name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    if np.abs(T[:3, 3]).max() > 2.0:
+        raise CalibrationError(f"{path}: {name} translation {T[:3, 3].tolist()} m is implausibly large (> 2 m)")
+    return T
+
+
+def load_calibration(path: str | Path | None = None) -> Calibration:
+    """Read and check a calibration file (default ``static/calibration/default.json``).
+
+    A bare name such as ``"default"`` is looked up in ``static/calibration/``.
+    """
+    p = Path(path) if path is not None else DEFAULT_CALIBRATION
+    if path is not None and not p.suffix and not p.exists():
+        p = CALIBRATION_DIR / f"{p.name}.json"
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        known = sorted(x.stem for x in CALIBRATION_DIR.glob("*.json"))
+        raise CalibrationError(f"calibration file {str(p)!r} does not exist; known: {known}") from None
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{p}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or data.get("schema") != 1:
+        raise CalibrationError(f"{p}: expected a JSON object with \"schema\": 1")
+    missing = [k for k in ("T_f_p", "T_p_cl", "T_cl_cr") if k not in data]
+    if missing:
+        raise CalibrationError(f"{p}: missing {missing}")
+    return Calibration(
+        T_f_p=_rigid(str(p), "T_f_p", data["T_f_p"]),
+        T_p_cl=_rigid(str(p), "T_p_cl", data["T_p_cl"]),
+        T_cl_cr=_rigid(str(p), "T_cl_cr", data["T_cl_cr"]),
+        flange_link=str(data.get("robot_flange_link", "fr3_link8")),
+        cameras=dict(data.get("cameras", {})),
+        probe=dict(data.get("probe", {})),
+        source=str(p),
+    )

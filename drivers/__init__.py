@@ -1,0 +1,1 @@
+"""Device drivers: real, simulated and replay."""
