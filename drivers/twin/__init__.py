@@ -1,0 +1,1 @@
+"""The simulated twin: patient, robot, cameras and scanner, with ground truth."""
