@@ -65,7 +65,9 @@ def _rigid(path: str, name: str, value: Any) -> np.ndarray:
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise CalibrationError(f"{path}: {name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     if np.abs(T[:3, 3]).max() > 2.0:
-        raise CalibrationError(f"{path}: {name} translation {T[:3, 3].tolist()} m is implausibly large (> 2 m)")
+        raise CalibrationError(
+            f"{path}: {name} translation {T[:3, 3].tolist()} m is implausibly large (> 2 m)"
+        )
     return T
 
 
@@ -85,7 +87,7 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
     except json.JSONDecodeError as exc:
         raise CalibrationError(f"{p}: not valid JSON ({exc})") from None
     if not isinstance(data, dict) or data.get("schema") != 1:
-        raise CalibrationError(f"{p}: expected a JSON object with \"schema\": 1")
+        raise CalibrationError(f'{p}: expected a JSON object with "schema": 1')
     missing = [k for k in ("T_f_p", "T_p_cl", "T_cl_cr") if k not in data]
     if missing:
         raise CalibrationError(f"{p}: missing {missing}")

@@ -121,7 +121,9 @@ class _Json(_Spec):
 
     def check(self, mtype: str, name: str, value: Any) -> Any:
         if not isinstance(value, self.kind):
-            raise MessageError(mtype, name, f"expected a JSON {self.kind.__name__}, got {type(value).__name__}")
+            raise MessageError(
+                mtype, name, f"expected a JSON {self.kind.__name__}, got {type(value).__name__}"
+            )
         try:
             json.dumps(value, allow_nan=False)
         except (TypeError, ValueError) as exc:
@@ -164,7 +166,13 @@ def _f(spec: _Spec, default: Any = dataclasses.MISSING) -> Any:
     return field(default=default, metadata={"spec": spec})
 
 
-def num(*, finite: bool = True, lo: float | None = None, hi: float | None = None, default: Any = dataclasses.MISSING) -> Any:
+def num(
+    *,
+    finite: bool = True,
+    lo: float | None = None,
+    hi: float | None = None,
+    default: Any = dataclasses.MISSING,
+) -> Any:
     return _f(_Float(finite, lo, hi), default)
 
 
@@ -176,7 +184,9 @@ def flag(*, default: Any = dataclasses.MISSING) -> Any:
     return _f(_Bool(), default)
 
 
-def text(*, max_len: int = 4096, choices: tuple[str, ...] | None = None, default: Any = dataclasses.MISSING) -> Any:
+def text(
+    *, max_len: int = 4096, choices: tuple[str, ...] | None = None, default: Any = dataclasses.MISSING
+) -> Any:
     return _f(_Text(max_len, choices), default)
 
 
@@ -242,7 +252,9 @@ class RgbdFrame(Message):
     def validate(self) -> RgbdFrame:
         super().validate()
         if self.depth.shape != self.color.shape[:2]:
-            raise MessageError(self.TYPE, "color", f"shape {self.color.shape[:2]} differs from depth {self.depth.shape}")
+            raise MessageError(
+                self.TYPE, "color", f"shape {self.color.shape[:2]} differs from depth {self.depth.shape}"
+            )
         return self
 
 
@@ -491,8 +503,8 @@ def encode(msg: Message) -> bytes:
         "arrays": [[name, a.dtype.str, list(a.shape)] for name, a in arrays],
     }
     hb = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
-    parts = [MAGIC, _HEADER_LEN.pack(len(hb)), hb]
-    parts.extend(memoryview(a).cast("B") for _, a in arrays)
+    parts: list[bytes | memoryview] = [MAGIC, _HEADER_LEN.pack(len(hb)), hb]
+    parts.extend(memoryview(a).cast("B") for _, a in arrays)  # type: ignore[arg-type]
     return b"".join(parts)
 
 
@@ -517,14 +529,17 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
         raise MessageError(want, "", f"header is not JSON: {exc}") from None
     if not isinstance(header, dict):
         raise MessageError(want, "", "header is not a JSON object")
-    mtype = header.get("type")
-    cls = _REGISTRY.get(mtype) if isinstance(mtype, str) else None
+    raw_type = header.get("type")
+    cls = _REGISTRY.get(raw_type) if isinstance(raw_type, str) else None
     if cls is None:
-        raise MessageError(want, "type", f"unknown message type {mtype!r}; known: {sorted(_REGISTRY)}")
+        raise MessageError(want, "type", f"unknown message type {raw_type!r}; known: {sorted(_REGISTRY)}")
+    mtype = cls.TYPE
     if expect is not None and cls is not expect:
         raise MessageError(want, "type", f"got a {mtype!r} message where {want!r} was expected")
     if header.get("schema") != cls.SCHEMA:
-        raise MessageError(mtype, "schema", f"schema version {header.get('schema')!r}, this build reads {cls.SCHEMA}")
+        raise MessageError(
+            mtype, "schema", f"schema version {header.get('schema')!r}, this build reads {cls.SCHEMA}"
+        )
     scalars = header.get("fields")
     descs = header.get("arrays")
     if not isinstance(scalars, dict) or not isinstance(descs, list):
@@ -543,7 +558,11 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
             dtype = np.dtype(dtype_s)
         except TypeError:
             raise MessageError(mtype, name, f"unknown dtype {dtype_s!r}") from None
-        if dtype.hasobject or not isinstance(shape, list) or not all(isinstance(s, int) and s >= 0 for s in shape):
+        if (
+            dtype.hasobject
+            or not isinstance(shape, list)
+            or not all(isinstance(s, int) and s >= 0 for s in shape)
+        ):
             raise MessageError(mtype, name, f"invalid dtype/shape {dtype_s!r} {shape!r}")
         count = math.prod(shape)
         if count > spec.max_elems:
@@ -587,4 +606,3 @@ def to_dict(msg: Message) -> dict[str, Any]:
 def replace(msg: M, **changes: Any) -> M:
     """A copy of ``msg`` with some fields changed (validated)."""
     return dataclasses.replace(msg, **changes).validate()  # type: ignore[type-var]
-

@@ -53,7 +53,9 @@ def check_endpoint(endpoint: str, *, allow_remote: bool = False) -> str:
     if proto == "unixsock-stream":
         return endpoint
     if proto not in ("tcp", "udp", "tls", "quic"):
-        raise BusConfigError(f"endpoint {endpoint!r}: protocol {proto!r} is not tcp, udp, tls, quic or unixsock-stream")
+        raise BusConfigError(
+            f"endpoint {endpoint!r}: protocol {proto!r} is not tcp, udp, tls, quic or unixsock-stream"
+        )
     host, colon, port = rest.split("#", 1)[0].rpartition(":")
     if not colon or not port.isdigit() or not (0 <= int(port) <= 65535):
         raise BusConfigError(f"endpoint {endpoint!r} lacks a port 0-65535 after the host")
@@ -143,7 +145,9 @@ class Bus:
     def publish(self, key: keys.Key, msg: Message, **parts: str) -> None:
         """Encode and put ``msg`` on ``key`` (the message type must match the key table)."""
         if key.kind != "pub" or not isinstance(msg, key.message):
-            raise TypeError(f"{type(msg).__name__} cannot be published on {key.expr} ({key.message.__name__})")
+            raise TypeError(
+                f"{type(msg).__name__} cannot be published on {key.expr} ({key.message.__name__})"
+            )
         expr = self.key(key, **parts)
         pub = self._publishers.get(expr)
         if pub is None:
@@ -220,7 +224,9 @@ class Bus:
                 return decode(r.ok.payload.to_bytes(), CommandReply)
             err = r.err.payload.to_string() if r.err is not None else "unknown error"
             raise RuntimeError(f"{expr}: {err}")
-        raise TimeoutError(f"no backend answered on {expr} within {timeout_s:.1f} s (is `omnitilt backend` running?)")
+        raise TimeoutError(
+            f"no backend answered on {expr} within {timeout_s:.1f} s (is `omnitilt backend` running?)"
+        )
 
     def declare_alive(self, name: str) -> Any:
         """Declare this process's liveliness token ``<prefix>/alive/<name>``."""

@@ -11,14 +11,20 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "sim": ("omnitilt.launcher", "start the simulated twin, the backend and the console (prints the console URL)"),
+    "sim": (
+        "omnitilt.launcher",
+        "start the simulated twin, the backend and the console (prints the console URL)",
+    ),
     "backend": ("backend.service", "run the backend control process (perception, control, workflow, safety)"),
     "console": ("app.console", "run the browser operator console (viser)"),
     "driver": ("drivers.runner", "run one device driver: camera | robot | ultrasound | spacemouse | twin"),
     "status": ("omnitilt.status", "ask the running system for stream rates, ages, latencies, state, safety"),
     "command": ("omnitilt.status", "send one command to the backend and print its reply"),
     "bench": ("omnitilt.bench", "run a benchmark: perception | control | bus | twin | console"),
-    "experiment": ("omnitilt.experiments", "run an experiment on the twin: surface-models | flat | phantom | respiration"),
+    "experiment": (
+        "omnitilt.experiments",
+        "run an experiment on the twin: surface-models | flat | phantom | respiration",
+    ),
     "keys": ("omnitilt.status", "print the bus key table"),
 }
 

@@ -10,7 +10,9 @@ from types import ModuleType
 
 def available(package: ModuleType) -> list[str]:
     """Names of the runnable modules in ``package`` (module ``surface_models`` is ``surface-models``)."""
-    return sorted(m.name.replace("_", "-") for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+    return sorted(
+        m.name.replace("_", "-") for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_")
+    )
 
 
 def run(package: ModuleType, what: str, argv: list[str]) -> int:

@@ -1,0 +1,252 @@
+"""The live backend shell: the :class:`~backend.core.BackendCore` driven by zenoh and the wall clock.
+
+Threads (one process):
+
+- zenoh callbacks hand each message to the core (``on_*``) with its arrival time and wake workers;
+- a perception worker runs ``core.perceive`` on each new camera pair and publishes the surface;
+- a scoring worker runs ``core.score`` on each new B-mode frame and publishes the score;
+- a status worker publishes ``ControlStatus`` (20 Hz) and the core's events;
+- the main thread runs the fixed-rate control loop (default 1 kHz): ``core.control_step`` → publish
+  the joint-velocity command, and measures its own period, jitter and camera-to-command latency.
+
+The interpreter's thread switch interval is shortened so the control thread gets the GIL back
+within a fraction of a control period while perception computes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import os
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from backend.core import BackendCore
+from backend.recorder import Recorder, RecorderError
+from bus import keys
+from bus.lifecycle import announce_ready, shutdown_event
+from bus.messages import Command, CommandReply, to_dict
+from bus.session import Bus, open_session
+
+log = logging.getLogger("omnitilt.backend")
+
+STATUS_HZ = 20.0
+STATS_WINDOW = 4000
+
+
+class LoopStats:
+    """Period, jitter and latency statistics of the control loop over a sliding window."""
+
+    def __init__(self, period_s: float, window: int = STATS_WINDOW) -> None:
+        self.nominal = period_s
+        self.periods: collections.deque[float] = collections.deque(maxlen=window)
+        self.latencies: collections.deque[float] = collections.deque(maxlen=window)
+        self.work: collections.deque[float] = collections.deque(maxlen=window)
+        self.overruns = 0
+
+    def add(self, period_s: float, work_s: float, latency_s: float | None) -> None:
+        self.periods.append(period_s)
+        self.work.append(work_s)
+        if latency_s is not None:
+            self.latencies.append(latency_s)
+        if period_s > 2.0 * self.nominal:
+            self.overruns += 1
+
+    def summary(self) -> dict[str, float]:
+        """rate_hz, period_p50_s, period_p99_s, jitter_p99_s, work_p50_s, work_p99_s, latency_s, overruns."""
+        if not self.periods:
+            return {}
+        p = np.fromiter(self.periods, float)
+        w = np.fromiter(self.work, float)
+        out = {
+            "rate_hz": float(1.0 / p.mean()),
+            "period_p50_s": float(np.percentile(p, 50)),
+            "period_p99_s": float(np.percentile(p, 99)),
+            "period_max_s": float(p.max()),
+            "jitter_p99_s": float(np.percentile(np.abs(p - self.nominal), 99)),
+            "work_p50_s": float(np.percentile(w, 50)),
+            "work_p99_s": float(np.percentile(w, 99)),
+            "overruns": float(self.overruns),
+        }
+        if self.latencies:
+            lat = np.fromiter(self.latencies, float)
+            out["latency_s"] = float(np.percentile(lat, 50))
+            out["latency_p99_s"] = float(np.percentile(lat, 99))
+        return out
+
+
+class BackendService:
+    """Wires a BackendCore to a Bus. ``run(stop)`` blocks in the control loop until ``stop`` is set."""
+
+    def __init__(
+        self, core: BackendCore, bus: Bus, *, control_hz: float = 1000.0, record_dir: str = "runs"
+    ) -> None:
+        if not 50.0 <= control_hz <= 2000.0:
+            raise ValueError(f"control rate {control_hz} Hz is outside 50–2000 Hz")
+        self.core = core
+        self.bus = bus
+        self.period = 1.0 / control_hz
+        self.stats = LoopStats(self.period)
+        self.recorder = Recorder(bus.session, bus.prefix, record_dir)
+        self._camera_new = threading.Event()
+        self._bmode_new = threading.Event()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+
+    # inputs ------------------------------------------------------------------------------------
+    def _wire(self) -> None:
+        core, bus = self.core, self.bus
+
+        def on_rgbd(msg: Any) -> None:
+            core.on_rgbd(msg, time.time())
+            self._camera_new.set()
+
+        def on_bmode(msg: Any) -> None:
+            core.on_bmode(msg, time.time())
+            self._bmode_new.set()
+
+        bus.subscribe(keys.CAMERA_RGBD, on_rgbd, camera_id="*")
+        bus.subscribe(keys.ROBOT_STATE, lambda m: core.on_robot_state(m, time.time()))
+        bus.subscribe(keys.BMODE, on_bmode)
+        bus.subscribe(keys.TELEOP, lambda m: core.on_teleop(m, time.time()))
+        bus.watch_alive(lambda name, up: core.on_liveliness(name, up, time.time()))
+        bus.serve(keys.COMMAND, self.handle_command)
+        bus.declare_alive("backend")
+
+    def handle_command(self, cmd: Command) -> CommandReply:
+        now = time.time()
+        if cmd.name == "status":
+            data = to_dict(self.core.status(now))
+            data["dropped"] = dict(self.bus.dropped)
+            data["recording"] = self.recorder.info()
+            return CommandReply(name="status", accepted=True, state=str(data.get("state", "")), data=data)
+        if cmd.name in ("record_start", "record_stop"):
+            try:
+                info = (
+                    self.recorder.start(str(cmd.args.get("name", "")))
+                    if cmd.name == "record_start"
+                    else self.recorder.stop()
+                )
+            except RecorderError as exc:
+                return CommandReply(name=cmd.name, accepted=False, reason=str(exc))
+            return CommandReply(name=cmd.name, accepted=True, data=info)
+        return self.core.command(cmd, now)
+
+    # workers -----------------------------------------------------------------------------------
+    def _worker(self, name: str, wake: threading.Event, work: Any) -> None:
+        while not self._stop.is_set():
+            if not wake.wait(0.1):
+                continue
+            wake.clear()
+            try:
+                work()
+            except Exception:
+                log.exception("%s worker step failed", name)
+
+    def _perceive(self) -> None:
+        est = self.core.perceive(time.time())
+        if est is not None:
+            self.bus.publish(keys.SURFACE, est)
+
+    def _score(self) -> None:
+        sc = self.core.score(time.time())
+        if sc is not None:
+            self.bus.publish(keys.SCORE, sc)
+
+    def _status_loop(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += 1.0 / STATUS_HZ
+            try:
+                self.core.set_loop_stats(self.stats.summary())
+                self.bus.publish(keys.STATUS, self.core.status(time.time()))
+                for ev in self.core.drain_events():
+                    self.bus.publish(keys.EVENT, ev)
+                    log.info("event %s: %s", ev.kind, ev.text)
+            except Exception:
+                log.exception("status publication failed")
+            self._stop.wait(max(0.0, next_t - time.monotonic()))
+
+    def start_workers(self) -> None:
+        self._wire()
+        for name, target in (
+            ("perception", lambda: self._worker("perception", self._camera_new, self._perceive)),
+            ("scoring", lambda: self._worker("scoring", self._bmode_new, self._score)),
+            ("status", self._status_loop),
+        ):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    # control loop ------------------------------------------------------------------------------
+    def run(self, stop: threading.Event) -> None:
+        """Fixed-rate control loop in the calling thread until ``stop`` is set, then a final zero command."""
+        period = self.period
+        next_t = time.monotonic()
+        last = next_t
+        while not stop.is_set():
+            now_m = time.monotonic()
+            t0 = time.perf_counter()
+            now = time.time()
+            cmd = self.core.control_step(now)
+            self.bus.publish(keys.ROBOT_COMMAND, cmd)
+            work = time.perf_counter() - t0
+            latency = now - cmd.source_stamp_s if cmd.source_stamp_s > 0 else None
+            self.stats.add(now_m - last, work, latency)
+            last = now_m
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -10 * period:  # fell far behind (machine stalled): do not try to catch up
+                next_t = time.monotonic()
+        self._stop.set()
+        final = self.core.control_step(time.time())
+        self.bus.publish(
+            keys.ROBOT_COMMAND, type(final)(seq=final.seq, stamp_s=final.stamp_s, dq=np.zeros(7))
+        )
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self.recorder.stop_if_running()
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="omnitilt backend", description="Run the backend control process.")
+    parser.add_argument("--bus", default=os.environ.get("OMNITILT_BUS"), help="zenoh hub endpoint")
+    parser.add_argument("--config", default=None, help="backend configuration TOML file")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="configuration override"
+    )
+    parser.add_argument("--control-hz", type=float, default=1000.0, help="control loop rate (Hz)")
+    parser.add_argument("--record-dir", default="runs", help="where record_start writes recordings")
+    parser.add_argument("--presets-dir", default=None, help="where view presets are saved")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO, format="%(levelname)s %(name)s: %(message)s"
+    )
+    from backend.config import load_config
+
+    try:
+        cfg = load_config(args.config, args.set)
+    except ValueError as exc:
+        print(f"omnitilt backend: {exc}", file=sys.stderr)
+        return 2
+    sys.setswitchinterval(2e-4)
+    stop = shutdown_event()
+    core = BackendCore(cfg, presets_dir=args.presets_dir)
+    with open_session(args.bus) as session:
+        bus = Bus(session)
+        service = BackendService(core, bus, control_hz=args.control_hz, record_dir=args.record_dir)
+        service.start_workers()
+        announce_ready("backend", f"control {args.control_hz:.0f} Hz on {bus.prefix}/robot/command")
+        try:
+            service.run(stop)
+        finally:
+            bus.close()
+    return 0

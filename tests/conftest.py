@@ -1,0 +1,33 @@
+"""Shared test fixtures: free loopback ports and bus endpoints, artifact directory."""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+ARTIFACTS = Path(
+    os.environ.get("OMNITILT_TEST_ARTIFACTS", Path(__file__).resolve().parent.parent / "artifacts")
+)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def bus_endpoint() -> str:
+    """A fresh loopback hub endpoint, so each test has a bus of its own."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def artifacts_dir() -> Path:
+    """Where tests leave screenshots, plots and logs for people to look at."""
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS

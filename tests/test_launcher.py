@@ -1,0 +1,177 @@
+"""The launcher starts and stops a child set cleanly, forwards Ctrl-C, reports a crashing child,
+and leaves no process behind, even when it is killed itself."""
+
+from __future__ import annotations
+
+import io
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import psutil
+import pytest
+
+from omnitilt.launcher import ChildSpec, Launcher
+
+CHILD = textwrap.dedent(
+    """
+    import os, signal, sys, time
+    name, mode = sys.argv[1], sys.argv[2]
+    pidfile = sys.argv[3]
+    open(pidfile, "a").write(f"{os.getpid()}\\n")
+    if mode == "grandchild":
+        import subprocess
+        g = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        open(pidfile, "a").write(f"{g.pid}\\n")
+    if mode == "stubborn":
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    print(f"ready: {name}", flush=True)
+    if mode == "crash":
+        time.sleep(0.5)
+        print("RuntimeError: camera cable unplugged", file=sys.stderr, flush=True)
+        sys.exit(3)
+    try:
+        while True:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        print(f"{name} stopping", flush=True)
+    """
+)
+
+
+def _spec(name: str, mode: str, pidfile: str) -> ChildSpec:
+    return ChildSpec(name, [sys.executable, "-c", CHILD, name, mode, pidfile])
+
+
+def _pids(pidfile: str) -> list[int]:
+    with open(pidfile) as f:
+        return [int(x) for x in f.read().split()]
+
+
+def _gone(pids: list[int], timeout_s: float = 5.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        alive = [
+            p for p in pids if psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE
+        ]
+        if not alive:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _run_in_thread_and_stop(launcher: Launcher, after_s: float) -> int:
+    import threading
+
+    result: list[int] = []
+    t = threading.Thread(target=lambda: result.append(launcher.run()))
+    t.start()
+    time.sleep(after_s)
+    launcher.stop()
+    t.join(20)
+    return result[0]
+
+
+def test_crashing_child_is_named_with_its_last_error(tmp_path) -> None:
+    pidfile = str(tmp_path / "pids")
+    out = io.StringIO()
+    launcher = Launcher(
+        [
+            _spec("camera", "crash", pidfile),
+            _spec("backend", "run", pidfile),
+            _spec("console", "grandchild", pidfile),
+        ],
+        out=out,
+        grace_s=2.0,
+    )
+    t0 = time.monotonic()
+    code = launcher.run()
+    assert code == 1
+    assert launcher.failure is not None
+    assert "child 'camera' exited with code 3" in launcher.failure
+    assert "camera cable unplugged" in launcher.failure
+    assert time.monotonic() - t0 < 15
+    assert _gone(_pids(pidfile)), "a child or grandchild outlived the launcher"
+    assert "all children stopped" in out.getvalue()
+
+
+def test_clean_stop_reaches_every_child_including_stubborn_ones(tmp_path) -> None:
+    pidfile = str(tmp_path / "pids")
+    out = io.StringIO()
+    launcher = Launcher(
+        [_spec("a", "run", pidfile), _spec("b", "stubborn", pidfile), _spec("c", "grandchild", pidfile)],
+        out=out,
+        grace_s=1.0,
+    )
+    t0 = time.monotonic()
+    assert _run_in_thread_and_stop(launcher, 2.0) == 0
+    assert time.monotonic() - t0 < 2.0 + 3 * 1.0 + 3.0
+    log = out.getvalue()
+    assert "ready a" in log and "ready b" in log and "all children ready" in log
+    assert "[a] a stopping" in log
+    assert "b still running, sending SIGTERM" in log
+    assert _gone(_pids(pidfile))
+
+
+def test_ctrl_c_on_a_real_launcher_process_stops_everything(tmp_path) -> None:
+    pidfile = str(tmp_path / "pids")
+    script = textwrap.dedent(
+        f"""
+        import sys
+        from omnitilt.launcher import ChildSpec, Launcher
+        child = {CHILD!r}
+        specs = [ChildSpec(n, [sys.executable, "-c", child, n, m, {pidfile!r}]) for n, m in
+                 (("twin", "run"), ("backend", "grandchild"))]
+        sys.exit(Launcher(specs, grace_s=1.0).run())
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if "all children ready" in line:
+            break
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(15) == 0
+    assert _gone(_pids(pidfile))
+
+
+def test_killed_launcher_leaves_no_orphans(tmp_path) -> None:
+    pidfile = str(tmp_path / "pids")
+    script = textwrap.dedent(
+        f"""
+        import sys
+        from omnitilt.launcher import ChildSpec, Launcher
+        child = {CHILD!r}
+        sys.exit(Launcher([ChildSpec("twin", [sys.executable, "-c", child, "twin", "run", {pidfile!r}])]).run())
+        """
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if "all children ready" in line:
+            break
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(5)
+    assert _gone(_pids(pidfile))
+
+
+def test_child_that_never_gets_ready_is_reported(tmp_path) -> None:
+    launcher = Launcher(
+        [ChildSpec("slow", [sys.executable, "-c", "import time; time.sleep(30)"])],
+        ready_timeout_s=1.0,
+        grace_s=1.0,
+        out=io.StringIO(),
+    )
+    assert launcher.run() == 1
+    assert launcher.failure == "not ready after 1 s: slow"
+
+
+def test_bad_child_sets_are_refused() -> None:
+    with pytest.raises(ValueError, match="at least one child"):
+        Launcher([])
+    with pytest.raises(ValueError, match="unique"):
+        Launcher([ChildSpec("a", ["true"]), ChildSpec("a", ["true"])])
