@@ -504,7 +504,7 @@ def encode(msg: Message) -> bytes:
     }
     hb = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
     parts: list[bytes | memoryview] = [MAGIC, _HEADER_LEN.pack(len(hb)), hb]
-    parts.extend(memoryview(a).cast("B") for _, a in arrays)  # type: ignore[arg-type]
+    parts.extend(memoryview(a.reshape(-1).view(np.uint8)) for _, a in arrays)
     return b"".join(parts)
 
 
@@ -594,12 +594,27 @@ def decode(payload: bytes | bytearray | memoryview, expect: type[M] | None = Non
     return msg.validate()  # type: ignore[return-value]
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with numpy types made plain and non-finite floats replaced by None (JSON has no NaN)."""
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return json_safe(value.item())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
 def to_dict(msg: Message) -> dict[str, Any]:
-    """A JSON-friendly view of a message (arrays as nested lists), for logs and ``status --json``."""
+    """A plain-JSON view of a message (arrays as nested lists, NaN/inf as None), for logs and
+    ``status --json``."""
     out: dict[str, Any] = {"type": msg.TYPE}
     for f in dataclasses.fields(msg):  # type: ignore[arg-type]
-        v = getattr(msg, f.name)
-        out[f.name] = v.tolist() if isinstance(v, np.ndarray) else v
+        out[f.name] = json_safe(getattr(msg, f.name))
     return out
 
 

@@ -206,7 +206,14 @@ class Bus:
                 except Exception as exc:  # a handler bug is refused, never a crash
                     log.exception("command handler failed for %s", cmd.name)
                     reply = CommandReply(name=cmd.name, accepted=False, reason=f"internal error: {exc}")
-            query.reply(query.key_expr, reply.encode())
+            try:
+                payload_out = reply.encode()
+            except MessageError as err:  # a reply that does not validate is a refusal, never silence
+                log.error("reply to %s does not validate: %s", reply.name, err)
+                payload_out = CommandReply(
+                    name=reply.name, accepted=False, reason=f"internal error: {err}"
+                ).encode()
+            query.reply(query.key_expr, payload_out)
 
         q = self.session.declare_queryable(expr, on_query)
         self._handles.append(q)

@@ -205,6 +205,13 @@ def test_non_finite_array_refused() -> None:
         m.decode(bad, m.RobotState)
 
 
+def test_empty_arrays_round_trip() -> None:
+    est = _examples()[5]
+    empty = m.replace(est, cloud_b=np.zeros((0, 3), np.float32), cloud_rgb=np.zeros((0, 3), np.uint8))
+    out = m.decode(empty.encode(), m.SurfaceEstimate)
+    assert out.cloud_b.shape == (0, 3) and out.cloud_rgb.shape == (0, 3)
+
+
 def test_type_mismatch_refused() -> None:
     with pytest.raises(m.MessageError, match="where 'joint_velocity' was expected"):
         m.decode(GOOD, m.JointVelocityCommand)
