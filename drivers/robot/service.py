@@ -1,0 +1,46 @@
+"""The robot process: follow ``robot/command`` and publish ``robot/state`` at the state rate."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from bus import keys
+from bus.messages import JointVelocityCommand
+from bus.session import Bus
+from drivers.base import DriverError, Rate, announce_ready
+from drivers.robot.robot import Robot
+
+log = logging.getLogger("omnitilt.drivers.robot")
+
+
+def serve(robot: Robot, bus: Bus, stop: threading.Event) -> int:
+    """Run ``robot`` on ``bus`` until ``stop`` is set; returns the exit code (1 when the robot fails
+    outside the latched-error path, e.g. a lost connection raised by franky's state read).
+
+    Every cycle (``robot.config.state_rate_hz``) streams the latest command (with the watchdog) and
+    publishes the state. The arm is stopped on the way out. Declares the liveliness token ``robot``
+    and prints ``ready: robot ...`` after the first published state.
+    """
+
+    def on_command(msg: JointVelocityCommand) -> None:
+        robot.command(msg.dq, msg.stamp_s)
+
+    with robot:
+        bus.subscribe(keys.ROBOT_COMMAND, on_command)
+        bus.declare_alive(robot.name)
+        rate = Rate(robot.config.state_rate_hz)
+        count = 0
+        try:
+            while True:
+                robot.step()
+                bus.publish(keys.ROBOT_STATE, robot.read_state())
+                count += 1
+                if count == 1:
+                    announce_ready(robot.name, robot.describe())
+                if not rate.sleep(stop):
+                    log.info("robot stopped after %d states", count)
+                    return 0
+        except DriverError as exc:
+            log.error("%s", exc)
+            return 1
