@@ -1,0 +1,570 @@
+"""The safety supervisor: called inside every control step, it decides which joint velocity goes out.
+
+Whatever the controller proposed, the decision's ``dq`` is what is sent. Reactions (design notes,
+section 4), strongest first:
+
+- e-stop → stop, latched until :meth:`SafetySupervisor.reset`;
+- a non-finite value anywhere → stop (latched);
+- a driver's liveliness lost (a required driver without its token, or any reported driver gone) → stop
+  (latched);
+- force above the hard limit → retract along -a (the probe axis at the fault) and then stop (latched);
+- camera, robot or B-mode stream stale → hold (orientation kept, force regulation only while the robot
+  stream is fresh), then stop (latched) after ``hold_then_stop_s``;
+- target tilt beyond the maximum → refuse (hold instead of following it);
+- joint or workspace limit approached → slow down (whole dq scaled, direction kept), then stop (latched)
+  where the next step would reach the margin.
+
+"Stop" is zero joint velocity in the very step the fault is seen. Every reaction carries a
+:class:`SafetyReason` whose text is written for the clinician at the console.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from backend.control import ControlOutput, ControlTarget, RobotModel, TwistMapper, rate_limit
+from backend.control.geometry import rotation_angle
+
+ACTIONS = ("none", "hold", "stop", "retract")
+STREAM_KINDS = ("camera", "robot", "bmode")
+_WHAT = {"camera": "camera view", "robot": "robot arm state", "bmode": "ultrasound image"}
+
+
+class SafetyError(Exception):
+    """Base of the supervisor's errors."""
+
+
+class SafetyConfigError(SafetyError, ValueError):
+    """A threshold or stream table the supervisor cannot use, or inputs that do not match it."""
+
+
+def _default_stream_kinds() -> dict[str, str]:
+    return {"camera-left": "camera", "camera-right": "camera", "robot": "robot", "ultrasound": "bmode"}
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Thresholds of the supervisor (units in the names; {b} is the robot base).
+
+    period_s: nominal control period (dt of the first check); max_step_s: longest dt used for the
+        acceleration limit.
+    force_hard_limit_n: contact force magnitude above which the probe is retracted.
+    force_release_n, retract_distance_m: the retract ends once the force is below force_release_n and the
+        tip has moved retract_distance_m back along the axis, or after retract_max_s; then stop.
+    retract_speed_mps: retract speed along -a.
+    stale_camera_s, stale_robot_s, stale_bmode_s: age beyond which a stream of that kind is stale.
+    hold_then_stop_s: a stale stream that does not recover within this long turns the hold into a stop.
+    tilt_max_rad: largest normal-relative target angle accepted.
+    joint_margin_rad: reaching this distance from a joint limit while moving toward it stops the arm;
+        joint_slow_zone_rad: within this distance the whole command is slowed, linearly with the distance
+        down to slow_min_fraction of it at the margin (so the arm creeps to the margin, then stops).
+        These lie inside the controller's own joint stop margin: they act only when a command that did
+        not come from the controller's limiter (or an overshoot) drives a joint on.
+    workspace_min_b_m, workspace_max_b_m: (3,) the box in {b} the probe tip must stay in;
+        workspace_margin_m, workspace_slow_zone_m: as for joints, in metres from the faces.
+    slow_min_fraction: the slowest fraction of the command kept inside a slow zone.
+    dq_max_rad_s: (7,) joint speed limit of the supervisor's own hold and retract commands.
+    ddq_max_rad_s2: (7,) acceleration limit of hold commands and of resuming after a hold.
+    sigma_damping_threshold, damping_max: pseudo-inverse damping of the supervisor's own commands.
+    stream_kinds: every stream the supervisor watches and its kind ("camera", "robot", "bmode");
+        a stream missing from ``SafetyInputs.stream_age_s`` counts as stale.
+    required_alive: drivers whose liveliness token must be present.
+    """
+
+    period_s: float = 0.001
+    max_step_s: float = 0.005
+    force_hard_limit_n: float = 25.0
+    force_release_n: float = 1.0
+    retract_speed_mps: float = 0.02
+    retract_distance_m: float = 0.02
+    retract_max_s: float = 3.0
+    stale_camera_s: float = 0.3
+    stale_robot_s: float = 0.05
+    stale_bmode_s: float = 0.5
+    hold_then_stop_s: float = 2.0
+    tilt_max_rad: float = math.radians(60.0)
+    joint_margin_rad: float = 0.01
+    joint_slow_zone_rad: float = 0.04
+    workspace_min_b_m: tuple[float, float, float] = (0.15, -0.6, 0.0)
+    workspace_max_b_m: tuple[float, float, float] = (0.85, 0.6, 0.9)
+    workspace_margin_m: float = 0.005
+    workspace_slow_zone_m: float = 0.03
+    slow_min_fraction: float = 0.1
+    dq_max_rad_s: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.5, 1.5, 1.5)
+    ddq_max_rad_s2: tuple[float, ...] = (5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0)
+    sigma_damping_threshold: float = 0.04
+    damping_max: float = 0.04
+    stream_kinds: dict[str, str] = field(default_factory=_default_stream_kinds)
+    required_alive: tuple[str, ...] = ("camera-left", "camera-right", "robot", "ultrasound")
+
+    def __post_init__(self) -> None:
+        bad = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("stream_kinds", "required_alive", "workspace_min_b_m", "workspace_max_b_m"):
+                continue
+            values = v if isinstance(v, tuple) else (v,)
+            if not all(isinstance(x, int | float) and math.isfinite(x) and x > 0 for x in values):
+                bad[f.name] = v
+        if bad:
+            raise SafetyConfigError(f"safety config values must be finite and > 0: {bad}")
+        for name in ("dq_max_rad_s", "ddq_max_rad_s2"):
+            if len(getattr(self, name)) != 7:
+                raise SafetyConfigError(f"{name} needs 7 values (one per joint), got {getattr(self, name)}")
+        lo, hi = np.asarray(self.workspace_min_b_m, float), np.asarray(self.workspace_max_b_m, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(hi - lo > 2 * self.workspace_slow_zone_m):
+            raise SafetyConfigError(
+                f"workspace box min {self.workspace_min_b_m} / max {self.workspace_max_b_m} must be 3-vectors "
+                f"with max - min > 2 × workspace_slow_zone_m ({self.workspace_slow_zone_m})"
+            )
+        if not self.joint_margin_rad < self.joint_slow_zone_rad:
+            raise SafetyConfigError(
+                f"joint_margin_rad {self.joint_margin_rad} must be < joint_slow_zone_rad {self.joint_slow_zone_rad}"
+            )
+        if not self.workspace_margin_m < self.workspace_slow_zone_m:
+            raise SafetyConfigError(
+                f"workspace_margin_m {self.workspace_margin_m} must be < workspace_slow_zone_m "
+                f"{self.workspace_slow_zone_m}"
+            )
+        if not self.force_release_n < self.force_hard_limit_n:
+            raise SafetyConfigError(
+                f"force_release_n {self.force_release_n} must be < force_hard_limit_n {self.force_hard_limit_n}"
+            )
+        wrong = {k: v for k, v in self.stream_kinds.items() if v not in STREAM_KINDS}
+        if wrong:
+            raise SafetyConfigError(f"stream kinds {wrong} are not among {list(STREAM_KINDS)}")
+
+    def stale_limit_s(self, kind: str) -> float:
+        """The staleness threshold (s) of a stream kind."""
+        return {"camera": self.stale_camera_s, "robot": self.stale_robot_s, "bmode": self.stale_bmode_s}[kind]
+
+
+@dataclass(frozen=True)
+class SafetyReason:
+    """One active safety condition.
+
+    code: machine name (e.g. "force_limit", "stale_camera", "estop"); action: "slow" | "hold" |
+    "refuse" | "retract" | "stop"; text: what happened and what the arm does, for the clinician.
+    """
+
+    code: str
+    action: str
+    text: str
+
+    def as_dict(self) -> dict[str, str]:
+        """{"code", "action", "text"} as carried by ``ControlStatus.safety``."""
+        return {"code": self.code, "action": self.action, "text": self.text}
+
+
+@dataclass(eq=False)
+class SafetyInputs:
+    """What the supervisor looks at in one step.
+
+    t: time of the step, s (strictly increasing). force_n: magnitude of the force the probe exerts on
+        the body, N (|wrench_p[:3]|). q: (7,) joint positions, rad. T_b_p: (4, 4) measured probe pose.
+    tilt_target_rad: the normal-relative tilt the operator commanded, rad (nan when none); checked
+        against tilt_max_rad together with the control target's own angle.
+    stream_age_s: {stream name: seconds since its newest valid message} for the streams of
+        ``SafetyConfig.stream_kinds``. alive: {driver name: liveliness token present}.
+    estop: an e-stop is pressed on an authorised console. values_finite: the shell found every number
+        it decoded this step finite.
+    """
+
+    t: float
+    force_n: float
+    q: np.ndarray
+    T_b_p: np.ndarray
+    tilt_target_rad: float = math.nan
+    stream_age_s: dict[str, float] = field(default_factory=dict)
+    alive: dict[str, bool] = field(default_factory=dict)
+    estop: bool = False
+    values_finite: bool = True
+
+
+@dataclass(frozen=True, eq=False)
+class SafetyDecision:
+    """The supervisor's verdict for one step.
+
+    dq: (7,) the joint velocity to send, rad/s. action: "none" | "hold" | "stop" | "retract" (the
+    strongest reaction in force; "none" may still be slowed, see reasons). reasons: every active
+    condition. latched: a stop is latched until ``SafetySupervisor.reset``.
+    """
+
+    dq: np.ndarray
+    action: str
+    reasons: list[SafetyReason]
+    latched: bool
+
+
+@dataclass
+class _Retract:
+    """A retract in progress: started at t0_s from tip p0_b (3,) along -a0_b (3,); the peak force seen."""
+
+    t0_s: float
+    p0_b: np.ndarray
+    a0_b: np.ndarray
+    peak_n: float
+
+
+def target_angle_rad(target: ControlTarget) -> float:
+    """The normal-relative angle (rad, ≥ 0) between -n_s and the target's a_des.
+
+    R_n_a targets: the rotation angle of R_n_a; direct targets: acos(cos tilt · cos inplane).
+    """
+    if target.R_n_a is not None:
+        return rotation_angle(np.asarray(target.R_n_a, dtype=np.float64))
+    c = math.cos(target.tilt_rad) * math.cos(target.inplane_rad)
+    return math.acos(min(1.0, max(-1.0, c)))
+
+
+class SafetySupervisor:
+    """Runs :meth:`check` once per control step, after ``Controller.step`` and before sending."""
+
+    def __init__(self, cfg: SafetyConfig, model: RobotModel) -> None:
+        self.cfg = cfg
+        self.model = model
+        self._ddq = np.asarray(cfg.ddq_max_rad_s2, dtype=np.float64)
+        self._dq_max = np.asarray(cfg.dq_max_rad_s, dtype=np.float64)
+        self._ws_lo = np.asarray(cfg.workspace_min_b_m, dtype=np.float64)
+        self._ws_hi = np.asarray(cfg.workspace_max_b_m, dtype=np.float64)
+        self.mapper = TwistMapper(
+            q_min=model.q_min,
+            q_max=model.q_max,
+            dq_max=self._dq_max,
+            ddq_brake=self._ddq,
+            stop_margin=cfg.joint_margin_rad,
+            slow_zone=cfg.joint_slow_zone_rad,
+            sigma_threshold=cfg.sigma_damping_threshold,
+            damping_max=cfg.damping_max,
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear a latched stop, a retract in progress and the stale-stream timer; the next command starts from rest.
+
+        A cause that persists (an e-stop still pressed, a driver still gone) latches again at the next check.
+        """
+        self._t_prev: float | None = None
+        self._dq_out = np.zeros(7)
+        self._latched: list[SafetyReason] = []
+        self._stale_since: float | None = None
+        self._retract: _Retract | None = None
+
+    @property
+    def latched(self) -> bool:
+        """A stop is latched (until :meth:`reset`)."""
+        return bool(self._latched)
+
+    def check_target(self, target: ControlTarget, tilt_target_rad: float = math.nan) -> SafetyReason | None:
+        """A "refuse" reason when the target's normal-relative angle (track mode) or ``tilt_target_rad``
+        exceeds tilt_max_rad; None when acceptable. The workflow calls this before accepting a command."""
+        angle = target_angle_rad(target) if target.mode == "track" else 0.0
+        if math.isfinite(tilt_target_rad):
+            angle = max(angle, abs(tilt_target_rad))
+        if angle <= self.cfg.tilt_max_rad:
+            return None
+        return SafetyReason(
+            "tilt_limit",
+            "refuse",
+            f"The requested probe angle of {math.degrees(angle):.1f}° from the surface normal is beyond the "
+            f"allowed {math.degrees(self.cfg.tilt_max_rad):.0f}°: request refused, the probe holds its angle.",
+        )
+
+    # ------------------------------------------------------------------------------------------------
+    def _dt(self, t: float) -> float:
+        if not math.isfinite(t):
+            raise SafetyError(f"safety check time t must be finite, got {t}")
+        if self._t_prev is None:
+            dt = self.cfg.period_s
+        else:
+            dt = t - self._t_prev
+            if not dt > 0.0:
+                raise SafetyError(f"safety check time must increase: t={t} s after t={self._t_prev} s")
+        self._t_prev = t
+        return min(dt, self.cfg.max_step_s)
+
+    def _stop(self, reasons: list[SafetyReason]) -> SafetyDecision:
+        for r in reasons:
+            if r.action in ("stop", "retract") and r not in self._latched:
+                self._latched.append(r)
+        self._retract = None
+        self._dq_out = np.zeros(7)
+        shown = list(self._latched) + [r for r in reasons if r not in self._latched]
+        return SafetyDecision(np.zeros(7), "stop", shown, True)
+
+    def check(self, inputs: SafetyInputs, proposed: ControlOutput, target: ControlTarget) -> SafetyDecision:
+        """Decide the joint velocity (7,) rad/s to send this step; see the module docstring for the rules."""
+        cfg = self.cfg
+        t = float(inputs.t)
+        dt = self._dt(t)
+        reasons: list[SafetyReason] = []
+
+        if inputs.estop:
+            reasons.append(
+                SafetyReason(
+                    "estop", "stop", "Emergency stop pressed: the arm is stopped. Release it and reset."
+                )
+            )
+        bad = self._nonfinite(inputs, proposed)
+        if bad:
+            reasons.append(
+                SafetyReason(
+                    "non_finite",
+                    "stop",
+                    f"An invalid measurement or command ({', '.join(bad)}) was seen: the arm is stopped.",
+                )
+            )
+        lost = [n for n in cfg.required_alive if not inputs.alive.get(n, False)]
+        lost += [n for n, ok in inputs.alive.items() if not ok and n not in cfg.required_alive]
+        if lost:
+            reasons.append(
+                SafetyReason(
+                    "liveliness_lost",
+                    "stop",
+                    f"Lost connection to {', '.join(lost)}: the arm is stopped until the device is back and reset.",
+                )
+            )
+        if reasons or self._latched:
+            return self._stop(reasons)
+
+        unknown = sorted(set(inputs.stream_age_s) - set(cfg.stream_kinds))
+        if unknown:
+            raise SafetyConfigError(
+                f"streams {unknown} are not in SafetyConfig.stream_kinds {sorted(cfg.stream_kinds)}"
+            )
+        q = np.asarray(inputs.q, dtype=np.float64)
+        T_b_p = np.asarray(inputs.T_b_p, dtype=np.float64)
+        a_now = T_b_p[:3, 2]
+        force = float(inputs.force_n)
+
+        # force above the hard limit: retract along -a, then stop
+        if force > cfg.force_hard_limit_n and self._retract is None:
+            self._retract = _Retract(t, T_b_p[:3, 3].copy(), a_now.copy(), force)
+        if self._retract is not None:
+            return self._retracting(self._retract, t, q, T_b_p, force, inputs, reasons)
+
+        # stale streams: hold, then stop
+        stale = self._stale(inputs, target)
+        robot_fresh = True
+        if stale:
+            if self._stale_since is None:
+                self._stale_since = t
+            held = t - self._stale_since
+            names = ", ".join(f"{_WHAT[k]} ({n})" for n, k, _ in stale)
+            if held >= cfg.hold_then_stop_s:
+                reasons.append(
+                    SafetyReason(
+                        "stale_timeout",
+                        "stop",
+                        f"The {names} did not recover within {cfg.hold_then_stop_s:.1f} s: the arm is stopped.",
+                    )
+                )
+                return self._stop(reasons)
+            for n, kind, age in stale:
+                robot_fresh = robot_fresh and kind != "robot"
+                since = f"has not updated for {age:.2f} s" if math.isfinite(age) else "has not been received"
+                reasons.append(
+                    SafetyReason(
+                        f"stale_{kind}",
+                        "hold",
+                        f"The {_WHAT[kind]} ({n}) {since}: holding the probe; the arm "
+                        f"stops in {cfg.hold_then_stop_s - held:.1f} s unless it recovers.",
+                    )
+                )
+        else:
+            self._stale_since = None
+
+        refuse = self.check_target(target, inputs.tilt_target_rad)
+        if refuse is not None:
+            reasons.append(refuse)
+
+        J = self.model.jacobian(q)
+        if stale or refuse is not None:
+            action = "hold"
+            v_f = float(proposed.v_force_mps) if robot_fresh else 0.0
+            twist = np.concatenate([v_f * a_now, np.zeros(3)]) if target.mode != "stop" else np.zeros(6)
+            dq = self.mapper.solve(q, J, twist).dq
+        else:
+            action = "none"
+            dq = np.asarray(proposed.dq, dtype=np.float64)
+        dq, stop_now = self._limits(q, T_b_p, J, dq, reasons)
+        if stop_now:
+            return self._stop(reasons)
+        dq, _ = rate_limit(dq, self._dq_out, self._ddq, dt)
+        self._dq_out = dq
+        return SafetyDecision(dq, action, reasons, False)
+
+    # ------------------------------------------------------------------------------------------------
+    def _nonfinite(self, inputs: SafetyInputs, proposed: ControlOutput) -> list[str]:
+        bad = []
+        if not inputs.values_finite:
+            bad.append("decoded data")
+        checks = {
+            "contact force": inputs.force_n,
+            "joint positions": inputs.q,
+            "probe pose": inputs.T_b_p,
+            "joint velocity command": proposed.dq,
+            "tip velocity command": proposed.twist_b,
+            "force regulation": proposed.v_force_mps,
+        }
+        for name, value in checks.items():
+            arr = np.asarray(value, dtype=np.float64)
+            if not np.isfinite(arr).all():
+                bad.append(name)
+        q = np.asarray(inputs.q)
+        T = np.asarray(inputs.T_b_p)
+        if q.shape != (7,) or T.shape != (4, 4) or np.asarray(proposed.dq).shape != (7,):
+            raise SafetyConfigError(
+                f"q must be (7,), T_b_p (4, 4) and proposed dq (7,), got {q.shape}, {T.shape}, "
+                f"{np.asarray(proposed.dq).shape}"
+            )
+        return bad
+
+    def _stale(self, inputs: SafetyInputs, target: ControlTarget) -> list[tuple[str, str, float]]:
+        if target.mode == "stop":
+            return []
+        out = []
+        for name, kind in self.cfg.stream_kinds.items():
+            age = float(inputs.stream_age_s.get(name, math.inf))
+            if age <= self.cfg.stale_limit_s(kind):
+                continue
+            if target.mode == "retract" and kind != "robot":
+                continue
+            out.append((name, kind, age))
+        return out
+
+    def _retracting(
+        self,
+        r: _Retract,
+        t: float,
+        q: np.ndarray,
+        T_b_p: np.ndarray,
+        force: float,
+        inputs: SafetyInputs,
+        reasons: list[SafetyReason],
+    ) -> SafetyDecision:
+        cfg = self.cfg
+        r.peak_n = max(r.peak_n, force)
+        a0 = r.a0_b
+        moved = float((r.p0_b - T_b_p[:3, 3]) @ a0)
+        elapsed = t - r.t0_s
+        reasons.append(
+            SafetyReason(
+                "force_limit",
+                "retract",
+                f"Contact force reached {r.peak_n:.1f} N, above the {cfg.force_hard_limit_n:.0f} N "
+                "limit: lifting the probe off the patient, then stopping.",
+            )
+        )
+        robot_age = min(
+            (
+                float(inputs.stream_age_s.get(n, math.inf))
+                for n, k in cfg.stream_kinds.items()
+                if k == "robot"
+            ),
+            default=0.0,
+        )
+        if robot_age > cfg.stale_robot_s:
+            reasons.append(
+                SafetyReason(
+                    "stale_robot",
+                    "stop",
+                    f"The robot arm state is {robot_age:.2f} s old while lifting the probe off: the arm is stopped.",
+                )
+            )
+            return self._stop(reasons)
+        done = (
+            force < cfg.force_release_n and moved >= cfg.retract_distance_m
+        ) or elapsed >= cfg.retract_max_s
+        if done:
+            reasons.append(
+                SafetyReason(
+                    "retract_done",
+                    "stop",
+                    f"The probe was lifted {1000 * moved:.0f} mm off after excessive force: the arm is stopped. "
+                    "Reset to continue.",
+                )
+            )
+            return self._stop(reasons)
+        _, J = self.model.kinematics(q)
+        twist = np.concatenate([-cfg.retract_speed_mps * a0, np.zeros(3)])
+        dq = self.mapper.solve(q, J, twist).dq
+        dq, stop_now = self._limits(q, T_b_p, J, dq, reasons)
+        if stop_now:
+            return self._stop(reasons)
+        self._dq_out = dq
+        return SafetyDecision(dq, "retract", reasons, False)
+
+    def _slow(self, d: np.ndarray, margin: float, zone: float) -> np.ndarray:
+        """Speed fraction at distances d from a limit: 1 outside the zone, ≥ slow_min_fraction inside, 0 at the margin."""
+        s = np.clip((d - margin) / (zone - margin), self.cfg.slow_min_fraction, 1.0)
+        return np.where(d <= margin, 0.0, s)
+
+    def _limits(
+        self, q: np.ndarray, T_b_p: np.ndarray, J: np.ndarray, dq: np.ndarray, reasons: list[SafetyReason]
+    ) -> tuple[np.ndarray, bool]:
+        """Slow dq (whole vector) near joint and workspace limits; report a stop where motion is blocked."""
+        cfg = self.cfg
+        p = T_b_p[:3, 3]
+        zone_j, zone_w = cfg.joint_slow_zone_rad, cfg.workspace_slow_zone_m
+        if (
+            float(np.min(q - self.model.q_min)) > zone_j
+            and float(np.min(self.model.q_max - q)) > zone_j
+            and float(np.min(p - self._ws_lo)) > zone_w
+            and float(np.min(self._ws_hi - p)) > zone_w
+        ):
+            return dq, False  # far from every limit: nothing to slow or stop
+        scale = 1.0
+        # joints: distance to the limit each joint moves toward
+        toward_up = dq > 1e-9
+        toward_dn = dq < -1e-9
+        d = np.where(toward_up, self.model.q_max - q, np.where(toward_dn, q - self.model.q_min, np.inf))
+        s_j = self._slow(d, cfg.joint_margin_rad, cfg.joint_slow_zone_rad)
+        worst = int(np.argmin(s_j))
+        if s_j[worst] <= 0.0:
+            reasons.append(
+                SafetyReason(
+                    "joint_limit",
+                    "stop",
+                    f"Arm joint {worst + 1} reached the end of its travel: the arm is stopped.",
+                )
+            )
+            return np.zeros(7), True
+        if s_j[worst] < 1.0:
+            scale = float(s_j[worst])
+            reasons.append(
+                SafetyReason(
+                    "joint_limit_near",
+                    "slow",
+                    f"Arm joint {worst + 1} is close to the end of its travel: slowing down.",
+                )
+            )
+        # workspace box: distance to each face the tip moves toward
+        v = J[:3] @ dq
+        d_ws = np.where(v > 1e-9, self._ws_hi - p, np.where(v < -1e-9, p - self._ws_lo, np.inf))
+        s_w = self._slow(d_ws, cfg.workspace_margin_m, cfg.workspace_slow_zone_m)
+        axis = int(np.argmin(s_w))
+        if s_w[axis] <= 0.0:
+            reasons.append(
+                SafetyReason(
+                    "workspace_limit",
+                    "stop",
+                    f"The probe reached the edge of the allowed workspace ({'xyz'[axis]} = {p[axis]:.3f} m): "
+                    "the arm is stopped.",
+                )
+            )
+            return np.zeros(7), True
+        if s_w[axis] < 1.0:
+            scale = min(scale, float(s_w[axis]))
+            reasons.append(
+                SafetyReason(
+                    "workspace_near",
+                    "slow",
+                    f"The probe is close to the edge of the allowed workspace ({'xyz'[axis]} = {p[axis]:.3f} m): "
+                    "slowing down.",
+                )
+            )
+        return dq * scale, False
