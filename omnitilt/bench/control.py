@@ -176,6 +176,12 @@ def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="omnitilt bench control", description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=20_000, help="closed-loop steps to time (>= 20000)")
     parser.add_argument("--json", type=Path, help="write the results as JSON to this path")
+    parser.add_argument(
+        "--live-seconds",
+        type=float,
+        default=20.0,
+        help="also run the whole live system (twin, backend, console) this long and report its control loop (0 = skip)",
+    )
     args = parser.parse_args(argv)
     if args.steps < 20_000:
         print(
@@ -201,12 +207,48 @@ def main(argv: list[str]) -> int:
     print(f"{'fault':<18} {'periods':>7} {'ms':>8}  effect")
     for name, r in react.items():
         print(f"{name:<18} {r['periods']:>7} {r['ms']:>8.1f}  {r['effect']} ({r['action']})")
+    live = live_loop(args.live_seconds) if args.live_seconds > 0 else {}
+    if live:
+        print()
+        print(
+            f"live control loop with twin, backend and console running ({args.live_seconds:.0f} s, last 4 s window)"
+        )
+        print(f"{'statistic':<22} {'value':>12}")
+        for key, scale, unit in (
+            ("rate_hz", 1.0, "Hz"),
+            ("period_p50_s", 1e3, "ms"),
+            ("period_p99_s", 1e3, "ms"),
+            ("period_max_s", 1e3, "ms"),
+            ("jitter_p99_s", 1e3, "ms"),
+            ("work_p50_s", 1e6, "µs"),
+            ("work_p99_s", 1e6, "µs"),
+            ("latency_s", 1e3, "ms"),
+            ("latency_p99_s", 1e3, "ms"),
+        ):
+            if key in live:
+                print(f"{key:<22} {live[key] * scale:>9.2f} {unit}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
             json.dumps(
-                {"steps": args.steps, "load_average": load[0], "core_step": step, "reactions": react},
+                {
+                    "steps": args.steps,
+                    "load_average": load[0],
+                    "core_step": step,
+                    "reactions": react,
+                    "live_loop": live,
+                },
                 indent=2,
             )
         )
     return 0
+
+
+def live_loop(seconds: float) -> dict[str, float]:
+    """Run ``omnitilt sim`` for ``seconds`` and return the backend's loop statistics at the end
+    (period, jitter, work time and camera-to-command latency over the loop's sliding window)."""
+    from omnitilt.livesystem import LiveSystem
+
+    with LiveSystem(["--scenario", "flat"]) as system:
+        time.sleep(seconds)
+        return dict(system.status().get("loop") or {})
