@@ -1,0 +1,608 @@
+"""Local surface fit at the probe tip and its outward normal (paper eqs. 3–5, made frame-invariant and robust).
+
+The paper fits ``z = f(x, y)`` (eq. 3) to the fused cloud in the robot base frame by least squares
+(eq. 4) and takes the normal from the gradient at the tip (eq. 5). Here the same quadric is fitted in a
+*local* frame ``{l}`` whose z axis is the patch's own normal, so the result does not depend on how the
+body is oriented in ``{b}`` (rotating the cloud, the tip and ``view_dir`` rotates the normal the same
+way), with three further changes:
+
+1. Patch: the points whose distance from the tip *in the tangent plane* is at most ``patch_radius_m``
+   and whose height over the tangent plane is at most ``slab_m``; each is weighted by the smooth kernel
+   ``(1 − (t/R)²)²`` of its tangential distance ``t`` so the fit is local to the tip.
+2. Robust: iteratively reweighted least squares with Tukey's biweight on the residual heights, scale
+   from their median absolute deviation, started from the weights of the heights about their median
+   (a plane cannot bend toward a one-sided outlier cluster the way a first least-squares quadric can),
+   so flying pixels, hole edges and stray housing points get zero weight instead of bending the surface.
+3. Honest: the result carries rmse, inlier count and the conditioning of the solve, and the fit refuses
+   (raises a :class:`~backend.perception.errors.PerceptionError`) rather than guess: too few points,
+   collinear or clustered points, an ill-conditioned solve, a surface seen edge-on, too large an rmse or
+   too small an inlier fraction, and a strongly curved surface seen from one side only, whose normal at
+   the tip would be an extrapolation (``max_tip_outside``, ``max_extrapolated_turn_rad``).
+
+Algorithm for ``"quadric"`` and ``"plane"``:
+
+- thin the input by a fixed index stride to at most ``max_points`` points (the cost is then bounded
+  whatever N; pass a cloud already cropped around the tip to spend the budget inside the patch);
+- first frame: principal axes of the points within ``sqrt(patch_radius_m² + slab_m²)`` of the tip; z
+  is the least-variance axis, turned to the ``view_dir`` side (out of the body);
+- select and weight the patch in that frame, then solve the 6×6 (quadric) or 3×3 (plane) weighted
+  normal equations (Cholesky) on coordinates scaled by ``patch_radius_m``: ``1 + max_iter`` solves,
+  each reweighted from the previous residuals;
+- when the fitted normal is more than ``refine_angle_rad`` from that frame's z, select the patch again
+  in the frame whose z is the fitted normal (so the tangent radius is measured in the tangent plane)
+  and solve twice more, starting from the robust weights already found;
+- normal at the tip from eq. 5 in ``{l}``: ``(−a1, −a2, 1)`` normalised, rotated to ``{b}``.
+
+``"nearest"`` is the paper's naive baseline: the plane through the ``k_nearest`` input points nearest
+the tip (their least-variance principal axis), turned to the ``view_dir`` side.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from backend.perception.errors import DegenerateGeometry, InvalidInput, NonFiniteInput, TooFewPoints
+
+MODELS: tuple[str, ...] = ("quadric", "plane", "nearest")
+
+_MAD_TO_SIGMA = 1.4826  # median absolute deviation of a standard normal is 1/1.4826
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of :func:`fit_surface` (all lengths in metres, angles in radians).
+
+    patch_radius_m: radius of the patch around the tip, measured in the tangent plane (R).
+    slab_m: points farther than this from the tip along the patch normal are not part of the patch
+        (background, housing).
+    robust: reweight by Tukey's biweight (True) or plain weighted least squares (False).
+    max_iter: solves after the first, each reweighted from the previous residuals (robust fits only).
+    tukey_c: Tukey's constant in robust standard deviations; residuals beyond it get zero weight and
+        are not inliers (4.685 gives 95 % efficiency on Gaussian noise).
+    min_scale_m: floor of the robust residual scale (keeps noise-free input from collapsing the weights).
+    kernel: weight each point by ``(1 − (t/R)²)²`` of its tangential distance t (True) or uniformly.
+    refine_angle_rad: refit in the frame of the fitted normal when it is farther than this from the
+        first frame's z (0: always; π or more: never).
+    max_points: point budget: the input is thinned by a fixed index stride to at most this many points
+        before anything else ("quadric"/"plane"; "nearest" searches every point).
+    min_points: fewest patch points, and fewest inliers, a fit accepts.
+    k_nearest: neighbours of the tip used by the "nearest" model.
+    min_spread_m: the patch must extend at least this (standard deviation) along its second principal
+        axis; less means the points lie on a line.
+    max_condition: largest accepted 2-norm condition number of the scaled normal-equation matrix
+        (for "nearest": of the neighbours' in-plane covariance).
+    max_rmse_m: largest accepted inlier rmse; a worse patch is not a smooth surface.
+    min_inlier_fraction: smallest accepted fraction of patch points that are inliers.
+    max_view_angle_rad: largest accepted angle between the normal and ``view_dir``; a surface seen more
+        edge-on than this cannot be told inside from outside.
+    max_tip_outside, max_extrapolated_turn_rad: a quadric fit is refused when the tip lies farther than
+        max_tip_outside (Mahalanobis distance in the tangent plane) from the inliers' centroid *and* the
+        fitted surface turns by more than max_extrapolated_turn_rad between that centroid and the tip.
+    max_abs_m: largest accepted absolute coordinate of the tip and of the points the fit reads (metres
+        near a robot; beyond it float64 geometry loses the precision the fit needs).
+    """
+
+    patch_radius_m: float = 0.035
+    slab_m: float = 0.04
+    robust: bool = True
+    max_iter: int = 2
+    tukey_c: float = 4.685
+    min_scale_m: float = 5e-5
+    kernel: bool = True
+    refine_angle_rad: float = math.radians(1.0)
+    max_points: int = 1024
+    min_points: int = 30
+    k_nearest: int = 10
+    min_spread_m: float = 0.002
+    max_condition: float = 1e7
+    max_rmse_m: float = 0.003
+    min_inlier_fraction: float = 0.5
+    max_view_angle_rad: float = math.radians(85.0)
+    max_tip_outside: float = 2.5
+    max_extrapolated_turn_rad: float = 0.3
+    max_abs_m: float = 1e3
+
+    def __post_init__(self) -> None:
+        positive = (
+            "patch_radius_m",
+            "slab_m",
+            "tukey_c",
+            "min_scale_m",
+            "min_spread_m",
+            "max_rmse_m",
+            "max_abs_m",
+            "max_tip_outside",
+            "max_extrapolated_turn_rad",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise InvalidInput(f"fit option {name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.max_condition, int | float) and self.max_condition > 1):
+            raise InvalidInput(f"fit option max_condition must be > 1, got {self.max_condition!r}")
+        for name, lo in (("max_iter", 0), ("max_points", 16), ("min_points", 6), ("k_nearest", 3)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise InvalidInput(f"fit option {name} must be an integer >= {lo}, got {v!r}")
+        if not 0.0 < self.min_inlier_fraction <= 1.0:
+            raise InvalidInput(
+                f"fit option min_inlier_fraction must be in (0, 1], got {self.min_inlier_fraction!r}"
+            )
+        if not 0.0 < self.max_view_angle_rad < math.pi / 2:
+            raise InvalidInput(
+                f"fit option max_view_angle_rad must be in (0, π/2), got {self.max_view_angle_rad!r}"
+            )
+        if not (isinstance(self.refine_angle_rad, int | float) and self.refine_angle_rad >= 0):
+            raise InvalidInput(
+                f"fit option refine_angle_rad must be a number >= 0, got {self.refine_angle_rad!r}"
+            )
+        for name in ("robust", "kernel"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidInput(f"fit option {name} must be true or false, got {getattr(self, name)!r}")
+
+
+def fit_options(**options: object) -> FitOptions:
+    """:class:`FitOptions` from keyword options; an unknown name is refused with the valid names."""
+    names = [f.name for f in dataclasses.fields(FitOptions)]
+    unknown = sorted(set(options) - set(names))
+    if unknown:
+        raise InvalidInput(f"unknown fit option(s) {unknown}; valid options: {names}")
+    return FitOptions(**options)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceFit:
+    """A local surface fitted at the probe tip.
+
+    normal: (3,) unit surface normal at the tip in {b}, pointing out of the body (toward view_dir).
+    coeffs: (6,) [a0..a5] of ``z_l = a0 + a1 x_l + a2 y_l + a3 x_l² + a4 x_l y_l + a5 y_l²`` (metres) in
+        the local frame (a3..a5 are 0 for "plane" and "nearest").
+    T_b_l: (4, 4) the local frame in {b}: origin at the tip, z along the fit's reference normal.
+    rmse_m: root mean square residual height of the inliers (m).
+    n_inliers: patch points the robust fit kept (all patch points when not robust; k for "nearest").
+    n_points: patch points the fit considered (after the point budget).
+    condition: 2-norm condition number of the final scaled normal-equation matrix ("nearest": ratio of
+        the largest to the middle covariance eigenvalue).
+    model: "quadric", "plane" or "nearest".
+    tip_on_surface_b: (3,) the surface point under the tip, ``T_b_l · (0, 0, a0)``, in {b}.
+    patch_radius_m: the tangent-plane radius of the patch (m; the neighbours' radius for "nearest").
+    iterations: weighted solves in the final pass (0 for "nearest").
+    """
+
+    normal: np.ndarray
+    coeffs: np.ndarray
+    T_b_l: np.ndarray
+    rmse_m: float
+    n_inliers: int
+    n_points: int
+    condition: float
+    model: str
+    tip_on_surface_b: np.ndarray
+    patch_radius_m: float
+    iterations: int = 0
+
+    def residuals(self, points_b: np.ndarray) -> np.ndarray:
+        """(N,) height of each point of ``points_b`` (N, 3) in {b} above the fitted surface, along z_l (m)."""
+        P = np.asarray(points_b, dtype=np.float64).reshape(-1, 3)
+        L = (P - self.T_b_l[:3, 3]) @ self.T_b_l[:3, :3]
+        x, y, z = L[:, 0], L[:, 1], L[:, 2]
+        a = self.coeffs
+        return z - (a[0] + a[1] * x + a[2] * y + a[3] * x * x + a[4] * x * y + a[5] * y * y)
+
+
+# --------------------------------------------------------------------------------------------------
+# input checks
+
+
+def _as_points(points_b: object) -> np.ndarray:
+    try:
+        P = np.asarray(points_b)
+        if P.dtype.kind != "f":
+            P = P.astype(np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"points_b must be an (N, 3) numeric array ({exc})") from None
+    if P.size == 0:
+        raise TooFewPoints("points_b is empty: no points to fit")
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InvalidInput(f"points_b must have shape (N, 3), got {P.shape}")
+    return P
+
+
+def _check_read(D: np.ndarray, max_abs_m: float, n_in: int) -> None:
+    """Refuse NaN, infinity or coordinates beyond ``max_abs_m`` among the points read, D (3, n)."""
+    lo, hi = float(D.min()), float(D.max())  # NaN propagates through both
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        bad = int((~np.isfinite(D).all(axis=0)).sum())
+        raise NonFiniteInput(
+            f"{bad} of the {D.shape[1]} points read (of {n_in}) have NaN or infinite coordinates; all must be finite"
+        )
+    big = max(-lo, hi)
+    if big > max_abs_m:
+        raise NonFiniteInput(
+            f"a coordinate of {big:.3g} m exceeds max_abs_m = {max_abs_m:g} m; expected metres"
+        )
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _frame(x: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """(3, 3) right-handed rotation with columns x, z × x, z (x ⟂ z, both unit)."""
+    return np.array([x, _cross(z, x), z]).T
+
+
+def _as_vector(name: str, value: object, max_abs_m: float) -> np.ndarray:
+    try:
+        v = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInput(f"{name} must be a (3,) numeric vector, got {value!r}") from None
+    if v.shape != (3,):
+        raise InvalidInput(f"{name} must have shape (3,), got {v.shape}")
+    x, y, z = v.tolist()
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise NonFiniteInput(f"{name} {[x, y, z]} is not finite")
+    if max(abs(x), abs(y), abs(z)) > max_abs_m:
+        raise NonFiniteInput(f"{name} {[x, y, z]} exceeds max_abs_m = {max_abs_m:g} m")
+    return v
+
+
+def _as_direction(view_dir: object) -> np.ndarray:
+    if view_dir is None:
+        return np.array([0.0, 0.0, 1.0])
+    v = _as_vector("view_dir", view_dir, math.inf)
+    n = math.sqrt(float(v @ v))
+    if not n > 1e-12:
+        raise InvalidInput(f"view_dir {v.tolist()} has no direction; give a nonzero vector out of the body")
+    return v / n
+
+
+# --------------------------------------------------------------------------------------------------
+# the fits
+
+
+def fit_surface(
+    points_b: np.ndarray,
+    tip_b: np.ndarray,
+    model: str = "quadric",
+    view_dir: np.ndarray | None = None,
+    **options: object,
+) -> SurfaceFit:
+    """Fit the local surface at the probe tip and return its outward normal.
+
+    Args:
+        points_b: (N, 3) points in {b}, metres (any float dtype; Fortran order, as :func:`fuse`
+            returns, is read fastest).
+        tip_b: (3,) probe tip in {b}, metres.
+        model: "quadric" (eq. 3 in a local frame, robust), "plane" (first-order, same machinery) or
+            "nearest" (plane through the tip's k nearest points, the paper's naive baseline).
+        view_dir: (3,) a direction out of the body (toward the cameras: −probe z); it sets the normal's
+            sign. None means +z of {b} (a patient lying under the robot).
+        **options: any field of :class:`FitOptions` (patch_radius_m, slab_m, robust, max_iter, tukey_c,
+            min_scale_m, kernel, refine_angle_rad, max_points, min_points, k_nearest, min_spread_m,
+            max_condition, max_rmse_m, min_inlier_fraction, max_view_angle_rad, max_tip_outside,
+            max_extrapolated_turn_rad, max_abs_m).
+
+    Raises:
+        InvalidInput: wrong shapes, unknown model or option. NonFiniteInput: NaN/inf or coordinates
+        beyond ``max_abs_m`` in the tip or among the points the fit reads (all points when N <=
+        max_points and for "nearest"; otherwise the budget subset, the only points that can affect the
+        result). TooFewPoints: fewer than ``min_points`` in the patch or inliers.
+        DegenerateGeometry: collinear or ill-conditioned points, a surface seen edge-on, an rmse above
+        ``max_rmse_m``, too small an inlier fraction, or a curved surface whose normal would be
+        extrapolated to a tip outside the data (``max_tip_outside``, ``max_extrapolated_turn_rad``).
+    """
+    return fit_with_options(points_b, tip_b, model, view_dir, fit_options(**options))
+
+
+def fit_with_options(
+    points_b: np.ndarray, tip_b: np.ndarray, model: str, view_dir: np.ndarray | None, opts: FitOptions
+) -> SurfaceFit:
+    """:func:`fit_surface` with an already checked :class:`FitOptions` (what the per-frame pipeline calls)."""
+    if model not in MODELS:
+        raise InvalidInput(f"model {model!r} is not one of {list(MODELS)}")
+    P = _as_points(points_b)
+    tip = _as_vector("tip_b", tip_b, opts.max_abs_m)
+    view = _as_direction(view_dir)
+    if model == "nearest":
+        return _fit_nearest(P, tip, view, opts)
+    return _fit_height_field(P, tip, view, model == "quadric", opts)
+
+
+def _fit_nearest(P: np.ndarray, tip: np.ndarray, view: np.ndarray, o: FitOptions) -> SurfaceFit:
+    k = o.k_nearest
+    if len(P) < k:
+        raise TooFewPoints(f"{len(P)} points; the nearest-point normal needs k_nearest = {k}")
+    D = np.array(P.T, dtype=np.float64)
+    _check_read(D, o.max_abs_m, len(P))
+    D -= tip[:, None]
+    r2 = np.einsum("ij,ij->j", D, D)
+    idx = np.argpartition(r2, k - 1)[:k]
+    Q = D[:, idx]
+    c = Q.mean(axis=1)
+    Qc = Q - c[:, None]
+    evals, evecs = np.linalg.eigh(Qc @ Qc.T / k)
+    if not evals[1] > evals[2] / o.max_condition:
+        raise DegenerateGeometry(
+            f"the {k} points nearest the tip are collinear (covariance eigenvalues {evals.tolist()} m²)"
+        )
+    n = evecs[:, 0]
+    cos_view = float(n @ view)
+    if cos_view < 0:
+        n, cos_view = -n, -cos_view
+    _check_view(cos_view, o, "the nearest points' plane")
+    R = _frame(evecs[:, 2], n)
+    a0 = float(c @ n)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, tip
+    return SurfaceFit(
+        normal=n,
+        coeffs=np.array([a0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        T_b_l=T,
+        rmse_m=math.sqrt(max(float(evals[0]), 0.0)),
+        n_inliers=k,
+        n_points=k,
+        condition=float(evals[2] / evals[1]),
+        model="nearest",
+        tip_on_surface_b=tip + a0 * n,
+        patch_radius_m=math.sqrt(float(r2[idx].max())),
+    )
+
+
+def _check_view(cos_view: float, o: FitOptions, what: str) -> None:
+    if cos_view < math.cos(o.max_view_angle_rad):
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
+        raise DegenerateGeometry(
+            f"{what} is seen edge-on: its normal is {angle:.1f}° from view_dir, more than "
+            f"max_view_angle_rad = {math.degrees(o.max_view_angle_rad):.1f}°"
+        )
+
+
+def _fit_height_field(
+    P: np.ndarray, tip: np.ndarray, view: np.ndarray, quadric: bool, o: FitOptions
+) -> SurfaceFit:
+    n_in = len(P)
+    if n_in < o.min_points:
+        raise TooFewPoints(f"{n_in} points; the fit needs min_points = {o.min_points}")
+    step = -(-n_in // o.max_points)
+    D = np.array(P.T[:, ::step], dtype=np.float64)  # (3, n) copy, then relative to the tip
+    _check_read(D, o.max_abs_m, n_in)
+    D -= tip[:, None]
+    R_bl = _first_frame(D, view, o)
+    patch = _Patch(D, R_bl, quadric, o)
+    tukey = patch.irls(patch.plane_weights() if o.robust else None, 1 + o.max_iter if o.robust else 1)
+    n = patch.normal_b()
+    if o.refine_angle_rad < math.pi and float(n @ R_bl[:, 2]) < math.cos(o.refine_angle_rad):
+        x = R_bl[:, 0] - (R_bl[:, 0] @ n) * n
+        R_bl = _frame(x / math.sqrt(float(x @ x)), n)
+        carried = np.zeros(D.shape[1])
+        if tukey is not None:
+            carried[patch.sel] = tukey
+        patch = _Patch(D, R_bl, quadric, o)
+        patch.irls(np.compress(patch.sel, carried) if tukey is not None else None, 2 if o.robust else 1)
+    return patch.result(tip, view)
+
+
+def _first_frame(D: np.ndarray, view: np.ndarray, o: FitOptions) -> np.ndarray:
+    """(3, 3) columns x, y, z of the first local frame in {b}: principal axes of the points within
+    sqrt(patch_radius_m² + slab_m²) of the tip, z (least variance) turned to ``view`` (D is (3, n)
+    relative to the tip)."""
+    r2 = np.einsum("ij,ij->j", D, D)
+    Q = np.compress(r2 <= o.patch_radius_m**2 + o.slab_m**2, D, axis=1)
+    m = Q.shape[1]
+    if m < o.min_points:
+        raise TooFewPoints(
+            f"{m} points lie within {math.hypot(o.patch_radius_m, o.slab_m) * 100:.1f} cm of the tip "
+            f"(patch_radius_m = {o.patch_radius_m:g} m, slab_m = {o.slab_m:g} m); need min_points = {o.min_points}"
+        )
+    Q -= Q.sum(axis=1, keepdims=True) * (1.0 / m)
+    evals, evecs = np.linalg.eigh(Q @ Q.T * (1.0 / m))
+    spread = math.sqrt(max(float(evals[1]), 0.0))
+    if spread < o.min_spread_m:
+        raise DegenerateGeometry(
+            f"the patch spans only {spread * 1e3:.3g} mm (std) along its second axis, less than "
+            f"min_spread_m = {o.min_spread_m * 1e3:g} mm: the points lie on a line"
+        )
+    z = evecs[:, 0]
+    cos_view = float(z @ view)
+    if cos_view < 0:
+        z, cos_view = -z, -cos_view
+    _check_view(cos_view, o, "the patch")
+    return _frame(evecs[:, 2], z)
+
+
+class _Patch:
+    """The patch in one local frame and its robust weighted fit.
+
+    ``X`` rows: the basis [1, u, v, u², uv, v²] ([1, u, v] for a plane) of the scaled coordinates
+    u = x_l/R, v = y_l/R of the points within the tangent radius and slab, then their scaled heights
+    w = z_l/R (one product X·diag(weights)·Xᵀ gives the normal matrix and its right-hand side);
+    ``base``: kernel weights; ``sel``: which points of D are in the patch.
+    """
+
+    def __init__(self, D: np.ndarray, R_bl: np.ndarray, quadric: bool, o: FitOptions) -> None:
+        R = o.patch_radius_m
+        M = R_bl.T * (1.0 / R)
+        k = 6 if quadric else 3
+        B = np.empty((k + 2, D.shape[1]))  # the basis rows, then w, then u² + v²
+        B[0] = 1.0
+        np.matmul(M[:2], D, out=B[1:3])
+        np.matmul(M[2], D, out=B[k])
+        if quadric:
+            np.multiply(B[1], B[1], out=B[3])
+            np.multiply(B[1], B[2], out=B[4])
+            np.multiply(B[2], B[2], out=B[5])
+            np.add(B[3], B[5], out=B[k + 1])
+        else:
+            np.einsum("ij,ij->j", B[1:3], B[1:3], out=B[k + 1])
+        sel = B[k + 1] <= 1.0
+        sel &= np.abs(B[k]) <= o.slab_m / R
+        self.sel = sel
+        C = np.compress(sel, B, axis=1)
+        self.m = m = C.shape[1]
+        if m < o.min_points:
+            raise TooFewPoints(
+                f"{m} points lie within patch_radius_m = {R:g} m of the tip in the tangent plane and "
+                f"slab_m = {o.slab_m:g} m of it; need min_points = {o.min_points}"
+            )
+        self.k = k
+        self.X, self.w = C[: k + 1], C[k]
+        self._coef = np.zeros(k + 1)  # [−β, 1]: coef @ X is the residual w − β·basis
+        self._coef[k] = 1.0
+        if o.kernel:
+            base = np.subtract(1.0, C[k + 1])
+            base *= base
+            self.base: np.ndarray | None = base
+        else:
+            self.base = None
+        self.R_bl, self.quadric, self.o = R_bl, quadric, o
+        self.beta = np.zeros(k)
+        self.r = self.w
+        self.M = np.eye(k)
+        self.tukey: np.ndarray | None = None
+        self.iterations = 0
+
+    def plane_weights(self) -> np.ndarray:
+        """The robust start: Tukey weights, with a loose constant (3 × tukey_c), of the heights about their
+        median. The frame's plane cannot bend toward a one-sided outlier cluster the way a first
+        least-squares quadric can, and the loose cut keeps the points a curved surface lifts off it."""
+        h = self.m // 2
+        self.r = self.w - float(np.partition(self.w, h)[h])
+        return self._tukey(3.0)
+
+    def _tukey(self, loosen: float = 1.0) -> np.ndarray:
+        t = self.r * (1.0 / (loosen * self.o.tukey_c * self._scale()))
+        np.square(t, out=t)
+        np.subtract(1.0, t, out=t)
+        np.maximum(t, 0.0, out=t)
+        np.square(t, out=t)
+        return t
+
+    def _scale(self) -> float:
+        """Robust residual scale: 1.4826 × the (upper) median absolute residual, floored at min_scale_m."""
+        h = self.m // 2
+        floor = self.o.min_scale_m / self.o.patch_radius_m
+        return max(_MAD_TO_SIGMA * float(np.partition(np.abs(self.r), h)[h]), floor)
+
+    def irls(self, tukey: np.ndarray | None, solves: int) -> np.ndarray | None:
+        """``solves`` weighted solves starting from the robust weights ``tukey`` (m,) (None: all 1);
+        return (and keep) the robust weights of the final residuals (None when not robust)."""
+        k = self.k
+        for it in range(solves):
+            if tukey is None:
+                wts = self.base
+            else:
+                wts = tukey if self.base is None else self.base * tukey
+            G = (self.X if wts is None else self.X * wts) @ self.X.T  # [[M, rhs], [rhsᵀ, ·]]
+            M = G[:k, :k]
+            try:
+                beta = np.linalg.solve(M, G[:k, k])
+            except np.linalg.LinAlgError:
+                raise DegenerateGeometry(
+                    f"the {self.m} patch points do not determine a {'quadric' if self.quadric else 'plane'} "
+                    "(singular normal equations): they cluster or lie on a line"
+                ) from None
+            self.beta, self.M, self.iterations = beta, M, it + 1
+            np.negative(beta, out=self._coef[:k])
+            self.r = self._coef @ self.X
+            if not self.o.robust:
+                return None
+            tukey = self._tukey()
+        self.tukey = tukey
+        return tukey
+
+    def _check_support(self) -> None:
+        """Refuse to extrapolate the normal of a curved surface to a tip outside the data.
+
+        When the tip lies far outside the inliers (Mahalanobis distance of the tip from their centroid in
+        the tangent plane above max_tip_outside) and the surface turns, between that centroid and the tip,
+        by more than max_extrapolated_turn_rad (largest principal curvature × distance), the normal at the
+        tip is an extrapolation of the model, not a measurement: a quadric cannot follow a strongly curved
+        limb far beyond the part the cameras see.
+        """
+        o = self.o
+        inl = self.X[:6] @ (self.tukey > 0.0) if o.robust else self.X[:6].sum(axis=1)
+        n, su, sv, suu, suv, svv = (float(x) for x in inl)
+        cu, cv = su / n, sv / n
+        a, b, d = suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv
+        det = a * d - b * b
+        mahal = (
+            math.sqrt(max((d * cu * cu - 2 * b * cu * cv + a * cv * cv) / det, 0.0)) if det > 0 else math.inf
+        )
+        if mahal <= o.max_tip_outside:
+            return
+        R = o.patch_radius_m
+        h11, h12, h22 = 2 * self.beta[3] / R, self.beta[4] / R, 2 * self.beta[5] / R  # height Hessian, 1/m
+        kappa = abs((h11 + h22) / 2) + math.hypot((h11 - h22) / 2, h12)
+        turn = kappa * math.hypot(cu, cv) * R
+        if turn > o.max_extrapolated_turn_rad:
+            raise DegenerateGeometry(
+                f"the tip lies outside the seen surface (Mahalanobis distance {mahal:.1f} > max_tip_outside = "
+                f"{o.max_tip_outside:g}) and the surface turns by {math.degrees(turn):.0f}° between the data and "
+                f"the tip (> max_extrapolated_turn_rad = {math.degrees(o.max_extrapolated_turn_rad):.0f}°): "
+                "the normal would be an extrapolation; is one camera's view blocked?"
+            )
+
+    def normal_b(self) -> np.ndarray:
+        """(3,) unit normal at the tip in {b} (eq. 5 in the local frame)."""
+        g1, g2 = -float(self.beta[1]), -float(self.beta[2])
+        f = 1.0 / math.sqrt(g1 * g1 + g2 * g2 + 1.0)
+        return self.R_bl @ np.array([g1 * f, g2 * f, f])
+
+    def result(self, tip: np.ndarray, view: np.ndarray) -> SurfaceFit:
+        """The checked :class:`SurfaceFit` of the last solve (tip (3,) in {b})."""
+        o, m, R = self.o, self.m, self.o.patch_radius_m
+        if o.robust:  # inliers: the points with a nonzero final Tukey weight, |r| < tukey_c · scale
+            ri = np.compress(self.tukey > 0.0, self.r)
+            n_inl = len(ri)
+            rms = math.sqrt(float(ri @ ri) / n_inl) * R if n_inl else math.inf
+        else:
+            n_inl = m
+            rms = math.sqrt(float(self.r @ self.r) / m) * R
+        ev = np.linalg.eigvalsh(self.M)
+        condition = float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
+        if not condition <= o.max_condition:
+            raise DegenerateGeometry(
+                f"the patch's normal equations have condition number {condition:.3g} > max_condition = "
+                f"{o.max_condition:g}: the {m} points do not spread over the tangent plane"
+            )
+        if n_inl < o.min_points:
+            raise TooFewPoints(
+                f"only {n_inl} of {m} patch points are inliers; need min_points = {o.min_points}"
+            )
+        if n_inl < o.min_inlier_fraction * m:
+            raise DegenerateGeometry(
+                f"only {n_inl} of {m} patch points ({100 * n_inl / m:.0f} %) are inliers, fewer than "
+                f"min_inlier_fraction = {100 * o.min_inlier_fraction:.0f} %: not one smooth surface"
+            )
+        if rms > o.max_rmse_m:
+            raise DegenerateGeometry(
+                f"inlier rmse {rms * 1e3:.2f} mm exceeds max_rmse_m = {o.max_rmse_m * 1e3:g} mm: "
+                "the points do not lie on a smooth surface"
+            )
+        normal = self.normal_b()
+        _check_view(float(normal @ view), o, "the fitted surface")
+        if self.quadric:
+            self._check_support()
+        coeffs = np.zeros(6)
+        k = self.k  # metres from the scaled coefficients: z = R·w, x = R·u, y = R·v
+        coeffs[:k] = self.beta * np.array([R, 1.0, 1.0, 1.0 / R, 1.0 / R, 1.0 / R][:k])
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R_bl, tip
+        return SurfaceFit(
+            normal=normal,
+            coeffs=coeffs,
+            T_b_l=T,
+            rmse_m=rms,
+            n_inliers=n_inl,
+            n_points=m,
+            condition=condition,
+            model="quadric" if self.quadric else "plane",
+            tip_on_surface_b=tip + coeffs[0] * self.R_bl[:, 2],
+            patch_radius_m=R,
+            iterations=self.iterations,
+        )
