@@ -1,1 +1,22 @@
-"""The simulated twin: patient, robot, cameras and scanner, with ground truth."""
+"""The simulated twin: patient, robot, cameras and scanner, with ground truth.
+
+``load_scenario(name, overrides)`` builds a :class:`Scenario`; ``Twin(scenario)`` steps it on a
+simulated clock (lockstep); ``python -m drivers.twin.live`` serves it on the bus in real time.
+"""
+
+from drivers.twin.errors import BmodeUnavailableError, IKError, ScenarioError, TwinError
+from drivers.twin.scenario import Scenario, load_scenario, scenario_names, valid_keys
+from drivers.twin.twin import Snapshot, Twin
+
+__all__ = [
+    "BmodeUnavailableError",
+    "IKError",
+    "Scenario",
+    "ScenarioError",
+    "Snapshot",
+    "Twin",
+    "TwinError",
+    "load_scenario",
+    "scenario_names",
+    "valid_keys",
+]

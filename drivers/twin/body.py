@@ -1,0 +1,169 @@
+"""The patient: the skin surface placed in the robot base frame, moved by respiration.
+
+Frames: {pt} the patient (table) frame, z up out of the table, x lateral, y along the body; the body
+surface's top is at z_pt = 0 and the table top at z_pt = -table_depth. {body} sits at the scenario's
+target point on the skin with z along the outward normal; respiration moves {body} rigidly (a lift
+along its z and a tilt about its x), so every tissue point, the skin and the anatomy the B-mode slices,
+moves with it; the table stays still. ``T_b_body(t) = T_b_body0 · Trans(0, 0, lift(t)) · Rx(tilt(t))``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.twin import geometry as g
+from drivers.twin.scenario import Body, Placement, Respiration
+from drivers.twin.surface import SkinShape
+
+
+class Breathing:
+    """The respiratory waveform ``s(t) ∈ [0, 1]`` (0 end of expiration) and the body-frame motion."""
+
+    def __init__(self, cfg: Respiration, seed: int) -> None:
+        self.cfg = cfg
+        self._seed = seed
+        self._cache: dict[int, float] = {}
+
+    def _amplitude(self, breath: int) -> float:
+        """The amplitude factor of breath number ``breath`` (a pure function of the seed and the number)."""
+        if self.cfg.variability == 0.0:
+            return 1.0
+        a = self._cache.get(breath)
+        if a is None:
+            z = float(
+                np.random.default_rng(
+                    np.random.SeedSequence([self._seed, 101, abs(breath), int(breath < 0)])
+                ).standard_normal()
+            )
+            a = min(1.5, max(0.5, 1.0 + self.cfg.variability * z))
+            if len(self._cache) > 64:
+                self._cache.clear()
+            self._cache[breath] = a
+        return a
+
+    def level(self, t: float) -> float:
+        """s(t) scaled by that breath's amplitude; 0 when respiration is off."""
+        if not self.cfg.enabled:
+            return 0.0
+        arg = math.pi * self.cfg.rate_bpm / 60.0 * t + self.cfg.phase_rad
+        breath = math.floor(arg / math.pi)
+        return self._amplitude(breath) * math.sin(arg) ** (2 * self.cfg.exponent)
+
+    def motion(self, t: float) -> np.ndarray:
+        """(4, 4) ``T_body0_body(t)``: the lift along body z and the tilt about body x at time t."""
+        s = self.level(t)
+        a = math.radians(self.cfg.tilt_deg) * s
+        c, sn = math.cos(a), math.sin(a)
+        return np.array(
+            [
+                [1.0, 0.0, 0.0, 0.0],
+                [0.0, c, -sn, 0.0],
+                [0.0, sn, c, self.cfg.lift_mm * 1e-3 * s],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        )
+
+    def inverse_motion(self, t: float) -> np.ndarray:
+        """(4, 4) ``T_body_body0(t)``, the inverse of :meth:`motion`."""
+        s = self.level(t)
+        a = math.radians(self.cfg.tilt_deg) * s
+        c, sn = math.cos(a), math.sin(a)
+        lift = self.cfg.lift_mm * 1e-3 * s
+        return np.array(
+            [[1.0, 0.0, 0.0, 0.0], [0.0, c, sn, -sn * lift], [0.0, -sn, c, -c * lift], [0.0, 0.0, 0.0, 1.0]]
+        )
+
+
+@dataclass(frozen=True)
+class SceneGeometry:
+    """Everything the cameras need about the world at one instant, in the patient frame {pt}.
+
+    skin_alpha: (3,) the skin ``αx·x² + αy·y² + αz·z² + z = 0`` (f > 0 outside); T_pt_body: (4, 4);
+    half_extent: (2,) the body's footprint |x|, |y| in {pt}; table_z_pt: the table top under the body;
+    table_n_pt, table_d_pt: the table plane ``n·x = d`` in {pt} at this instant (it does not breathe).
+    """
+
+    skin_alpha: tuple[float, float, float]
+    T_pt_body: np.ndarray
+    half_extent: tuple[float, float]
+    table_z_pt: float
+    table_n_pt: np.ndarray
+    table_d_pt: float
+
+
+class Patient:
+    """The skin surface of one scenario in {b}, with its respiration."""
+
+    def __init__(self, body: Body, placement: Placement, respiration: Respiration, seed: int) -> None:
+        self.cfg = body
+        self.shape = SkinShape(body.shape, radius_m=body.radius_m, semi_axes_m=body.semi_axes_m)
+        self.skin_pt = self.shape.quadric
+        self.half_extent = (float(body.half_extent_m[0]), float(body.half_extent_m[1]))
+        self.table_z_pt = -float(body.table_depth_m)
+        # the target on the skin: straight down from above the footprint point
+        tx, ty = body.target_xy_m
+        o = np.array([tx, ty, 1.0])
+        t = float(self.skin_pt.ray_entry(o, np.array([[0.0], [0.0], [-1.0]]))[0])
+        if not math.isfinite(t):
+            raise ValueError(f"the target {body.target_xy_m} m is not on the {body.shape} surface")
+        target_pt = o - np.array([0.0, 0.0, t])
+        n = self.skin_pt.gradient(target_pt[None])[0]
+        R_pt_body = g.frame_from_z_x(n, np.array([1.0, 0.0, 0.0]))
+        self.T_pt_body = g.transform(R_pt_body, target_pt)
+        self.T_body_pt = g.inv(self.T_pt_body)
+        R_b_pt = g.rpy(*np.radians(placement.rpy_deg))
+        p_b_pt = np.asarray(placement.target_b_m, dtype=float) - R_b_pt @ target_pt
+        self.T_b_pt = g.transform(R_b_pt, p_b_pt)
+        self.T_b_body0 = self.T_b_pt @ self.T_pt_body
+        self.T_body0_b = g.inv(self.T_b_body0)
+        self.skin_body = self.skin_pt.in_frame(self.T_pt_body)
+        self.breathing = Breathing(respiration, seed)
+        # the table plane n·x = d in {b}
+        self._table_n_b = R_b_pt[:, 2].copy()
+        self._table_d_b = float(
+            self._table_n_b @ (self.T_b_pt @ np.array([0.0, 0.0, self.table_z_pt, 1.0]))[:3]
+        )
+
+    @property
+    def breathes(self) -> bool:
+        return self.breathing.cfg.enabled
+
+    def T_b_body(self, t: float) -> np.ndarray:
+        """(4, 4) the body frame in {b} at simulated time t (s)."""
+        return self.T_b_body0 @ self.breathing.motion(t)
+
+    def T_pt_b(self, t: float) -> np.ndarray:
+        """(4, 4) {b} in the patient frame at simulated time t (s)."""
+        return self.T_pt_body @ self.breathing.inverse_motion(t) @ self.T_body0_b
+
+    def scene(self, T_b_body: np.ndarray) -> SceneGeometry:
+        """The camera-facing geometry for a body pose ``T_b_body`` (4, 4)."""
+        T_b_pt = T_b_body @ self.T_body_pt
+        R, p = T_b_pt[:3, :3], T_b_pt[:3, 3]
+        n = R.T @ self._table_n_b
+        d = self._table_d_b - float(self._table_n_b @ p)
+        if np.allclose(n, [0.0, 0.0, 1.0], rtol=0.0, atol=1e-12):
+            n = np.array([0.0, 0.0, 1.0])
+        alpha = (float(self.skin_pt.A[0, 0]), float(self.skin_pt.A[1, 1]), float(self.skin_pt.A[2, 2]))
+        return SceneGeometry(alpha, self.T_pt_body, self.half_extent, self.table_z_pt, n, d)
+
+    def inside_footprint(self, X_body: np.ndarray) -> np.ndarray:
+        """(M,) bool: points X_body (M, 3) lie over the body's footprint (not over the bare table)."""
+        Xp = X_body @ self.T_pt_body[:3, :3].T + self.T_pt_body[:3, 3]
+        return (np.abs(Xp[:, 0]) <= self.half_extent[0]) & (np.abs(Xp[:, 1]) <= self.half_extent[1])
+
+    def may_touch(self, tip_pt: np.ndarray, reach_m: float) -> bool:
+        """Whether a probe whose tip is at ``tip_pt`` (3,) in {pt} can touch the skin: over the
+        footprint and within ``reach_m`` of the skin (first-order distance, never an overestimate
+        for these convex shapes)."""
+        x, y, z = float(tip_pt[0]), float(tip_pt[1]), float(tip_pt[2])
+        if abs(x) > self.half_extent[0] + reach_m or abs(y) > self.half_extent[1] + reach_m:
+            return False
+        q = self.skin_pt
+        ax, ay, az = q.A[0, 0], q.A[1, 1], q.A[2, 2]
+        f = ax * x * x + ay * y * y + az * z * z + z
+        grad = math.sqrt((2 * ax * x) ** 2 + (2 * ay * y) ** 2 + (2 * az * z + 1.0) ** 2)
+        return f / grad <= reach_m

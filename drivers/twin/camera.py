@@ -1,0 +1,317 @@
+"""Simulated D405 wrist cameras: depth by ray casting against the analytic skin, the table and the
+probe housing, with D405-like artefacts, and a registered colour image.
+
+Per frame: the pixel rays (fixed in the camera) are turned into the patient frame {pt}, intersected
+with the skin quadric (closed form, all pixels at once), clipped to the body footprint, then with the
+table plane and the probe housing (a cylinder around the probe axis, constant in the image, computed
+once).
+Artefacts in order: flying pixels beside depth jumps, depth noise σ_z = σ₀·(z / 0.1 m)², quantisation
+to the 0.1 mm depth unit, min-Z of the mode and the maximum range (depth 0), blob-shaped holes.
+Colour: skin in a warm tone with a texture fixed on the skin, the table dark grey-blue, the housing
+light grey, each dimmed with distance. Randomness is seeded by (scenario seed, camera, frame seq).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import cv2
+import numpy as np
+
+from bus.messages import RgbdFrame
+
+if TYPE_CHECKING:  # the scenario module imports the mode table from here
+    from drivers.twin.body import SceneGeometry
+    from drivers.twin.scenario import Cameras
+
+DEPTH_SCALE_M = 1e-4
+D405_HFOV_DEG = 87.0
+REFERENCE_DEPTH_M = 0.1  # the depth at which σ_z equals the scenario's depth_noise_m
+
+
+@dataclass(frozen=True)
+class D405Mode:
+    """A D405 depth mode: resolution (px), the minimum depth it measures (m) and its frame rates."""
+
+    width: int
+    height: int
+    min_z_m: float
+    fps: tuple[float, ...]
+
+
+_FAST = (5.0, 15.0, 30.0, 60.0, 90.0)
+D405_MODES: dict[str, D405Mode] = {
+    "1280x720": D405Mode(1280, 720, 0.100, (5.0, 15.0, 30.0)),
+    "848x480": D405Mode(848, 480, 0.070, _FAST),
+    "640x360": D405Mode(640, 360, 0.055, _FAST),
+    "480x270": D405Mode(480, 270, 0.045, _FAST),
+    "424x240": D405Mode(424, 240, 0.040, _FAST),
+}
+
+LABEL_NONE, LABEL_SKIN, LABEL_TABLE, LABEL_HOUSING = 0, 1, 2, 3
+
+
+def d405_intrinsics(mode: D405Mode, principal_offset_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """(3, 3) pinhole K of a D405 depth stream: square pixels, 87° horizontal field of view."""
+    f = (mode.width / 2.0) / math.tan(math.radians(D405_HFOV_DEG) / 2.0)
+    cx = (mode.width - 1) / 2.0 + principal_offset_px[0]
+    cy = (mode.height - 1) / 2.0 + principal_offset_px[1]
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Housing:
+    """The probe housing seen by the cameras: a cylinder of ``radius_m`` around probe z, from
+    z_p = ``z_near_m`` (just behind the face) back to z_p = ``z_far_m`` (towards the flange)."""
+
+    radius_m: float
+    z_near_m: float
+    z_far_m: float
+
+
+class SkinTexture:
+    """A brightness texture (≈ 1 ± amplitude) fixed on the skin, indexed by {pt} x, y.
+
+    Fine grain (about 1 mm), blotches (about 8 mm) and slow tone changes (about 5 cm), seeded.
+    """
+
+    def __init__(self, half_extent: tuple[float, float], amplitude: float, seed: int) -> None:
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 404]))
+        res = max(1e-3, 2.0 * max(half_extent) / 2048)
+        self.res = res
+        self.x0, self.y0 = -half_extent[0], -half_extent[1]
+        nx, ny = math.ceil(2 * half_extent[0] / res) + 1, math.ceil(2 * half_extent[1] / res) + 1
+        tex = np.zeros((ny, nx), dtype=np.float32)
+        for scale_m, weight in ((res, 0.5), (0.008, 0.35), (0.05, 0.15)):
+            cells = max(2, round(scale_m / res))
+            coarse = rng.standard_normal((ny // cells + 2, nx // cells + 2)).astype(np.float32)
+            tex += weight * cv2.resize(
+                coarse, (nx, ny), interpolation=cv2.INTER_CUBIC if cells > 1 else cv2.INTER_NEAREST
+            )
+        tex /= max(float(tex.std()), 1e-6)
+        #: (ny, nx) float32 brightness; texel (i, j) covers x = x0 + j·res, y = y0 + i·res
+        self.image = np.clip(1.0 + amplitude * tex, 0.5, 1.5).astype(np.float32)
+
+    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Brightness (H, W) float32 at {pt} coordinates x, y (H, W) float32 (an image's pixels); 1.0
+        off the footprint and at non-finite coordinates."""
+        mx = (x - np.float32(self.x0)) * np.float32(1.0 / self.res)
+        my = (y - np.float32(self.y0)) * np.float32(1.0 / self.res)
+        return cv2.remap(
+            self.image, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
+        )
+
+
+class D405:
+    """One simulated D405 rigidly mounted on the probe at ``T_p_c`` (4, 4) (its true pose in {p}).
+
+    The pixel rays are constant in {p}; per frame they are turned into the patient frame {pt}, where
+    the skin quadric is diagonal, with three element-wise combinations of their components (no large
+    matrix products), and intersected there in closed form.
+    """
+
+    NOISE_BANK = 1 << 20  # standard normals drawn once; each frame reads a random window
+
+    def __init__(
+        self,
+        camera_id: str,
+        mode: D405Mode,
+        T_p_c: np.ndarray,
+        cfg: Cameras,
+        housing: Housing,
+        texture: SkinTexture,
+        seed: int,
+        index: int,
+    ) -> None:
+        self.camera_id = camera_id
+        self.mode = mode
+        self.cfg = cfg
+        self.texture = texture
+        self.T_p_c = np.array(T_p_c, dtype=float)
+        self._seed = seed
+        self._index = index
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 300, index]))
+        offset = tuple(float(x) for x in rng.uniform(-0.01, 0.01, 2) * np.array([mode.width, mode.height]))
+        self.K = d405_intrinsics(mode, offset)
+        W, H = mode.width, mode.height
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        u = (np.arange(W) - cx) / fx
+        v = (np.arange(H) - cy) / fy
+        D_cam = np.stack([np.tile(u, H), np.repeat(v, W), np.ones(W * H)])
+        # ray directions in {p} (fixed: the camera is rigid on the probe); t along them is the depth z
+        D = self.T_p_c[:3, :3] @ D_cam
+        self._D = [np.ascontiguousarray(D[i], dtype=np.float32) for i in range(3)]
+        self._o = self.T_p_c[:3, 3].copy()
+        self._t_housing = self._housing_depth(D, housing)
+        palette = np.array(
+            [np.array(cfg.background_rgb) * 0.6, cfg.skin_rgb, cfg.background_rgb, cfg.housing_rgb]
+        )
+        self._lut = np.zeros((1, 256, 3), dtype=np.uint8)  # label -> RGB base colour
+        self._lut[0, :4] = np.round(palette).astype(np.uint8)
+        self._noise = rng.standard_normal(self.NOISE_BANK + W * H, dtype=np.float32)
+        self._hole_grid = (math.ceil(H / cfg.hole_size_px) + 1, math.ceil(W / cfg.hole_size_px) + 1)
+        self._hole_threshold = self._calibrate_holes(rng)
+
+    def _housing_depth(self, D: np.ndarray, h: Housing) -> np.ndarray:
+        o = self._o
+        c = o[0] ** 2 + o[1] ** 2 - h.radius_m**2
+        if c <= 0:
+            raise ValueError(
+                f"camera {self.camera_id} at {o.tolist()} m in {{p}} is inside the probe housing (radius {h.radius_m} m)"
+            )
+        a = D[0] ** 2 + D[1] ** 2
+        b = 2.0 * (o[0] * D[0] + o[1] * D[1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            disc = b * b - 4.0 * a * c
+            t = (-b - np.sqrt(disc)) / (2.0 * a)
+            z = o[2] + t * D[2]
+            hit = (disc >= 0) & (t > 0) & (z <= h.z_near_m) & (z >= h.z_far_m)
+        return np.where(hit, t, np.inf).astype(np.float32)
+
+    def _calibrate_holes(self, rng: np.random.Generator) -> float:
+        if self.cfg.hole_fraction == 0.0:
+            return -1.0
+        W, H = self.mode.width, self.mode.height
+        field = cv2.resize(
+            rng.random(self._hole_grid, dtype=np.float32), (W, H), interpolation=cv2.INTER_LINEAR
+        )
+        return float(np.quantile(field, self.cfg.hole_fraction))
+
+    def _lin(self, w: np.ndarray) -> np.ndarray:
+        """w · ray for every pixel, (N,) float32."""
+        Dx, Dy, Dz = self._D
+        out = Dx * np.float32(w[0])
+        out += Dy * np.float32(w[1])
+        out += Dz * np.float32(w[2])
+        return out
+
+    def ray_depth(
+        self, T_body_p: np.ndarray, scene: SceneGeometry
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Noise-free ray casting. Returns (t (N,) depth along the optical axis, inf where nothing is hit;
+        label (N,) uint8 of LABEL_*; x_pt, y_pt (N,) {pt} coordinates where each ray meets the skin's
+        surface, NaN or inf where it does not)."""
+        f32 = np.float32
+        inf = f32(np.inf)
+        T_pt_p = scene.T_pt_body @ T_body_p
+        R = T_pt_p[:3, :3]
+        ox, oy, oz = (R @ self._o + T_pt_p[:3, 3]).tolist()  # the camera in {pt}
+        Px, Py, Pz = self._lin(R[0]), self._lin(R[1]), self._lin(R[2])  # the rays in {pt}
+        ax, ay, az = scene.skin_alpha  # skin: ax x² + ay y² + az z² + z = 0
+        cq = ax * ox * ox + ay * oy * oy + az * oz * oz + oz
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if cq <= 0:  # the camera is inside the body: it sees nothing
+                t_skin = np.full_like(Pz, inf)
+            elif ax == ay == az == 0.0:
+                t_skin = f32(-oz) / Pz
+                t_skin[Pz >= 0] = inf
+            else:
+                bq = Pz * f32(2 * az * oz + 1)
+                aq = (Pz * Pz) * f32(az)
+                for a, o_k, P in ((ax, ox, Px), (ay, oy, Py)):
+                    if a != 0.0:
+                        bq += P * f32(2 * a * o_k)
+                        aq += (P * P) * f32(a)
+                disc = bq * bq
+                disc -= f32(4.0 * cq) * aq
+                qq = np.sqrt(disc)  # NaN where disc < 0: those rays miss and are set to inf below
+                qq -= bq
+                qq *= f32(0.5)  # > 0 on every ray that enters (bq < 0): the stable root formula
+                t_skin = np.minimum(qq / aq, f32(cq) / qq)
+                t_skin[(disc < 0) | (bq >= 0)] = inf
+            x_pt = Px * t_skin + f32(ox)
+            y_pt = Py * t_skin + f32(oy)
+            hx, hy = scene.half_extent
+            off = (np.abs(x_pt) > hx) | (np.abs(y_pt) > hy)
+            if ax or ay or az:
+                off |= Pz * t_skin + f32(oz) < scene.table_z_pt
+            t_skin[off] = inf
+            # the table plane n·x = d in {pt} (it stays still in {b} while {pt} breathes)
+            n, d = scene.table_n_pt, scene.table_d_pt
+            den = Pz if (n[0] == 0.0 and n[1] == 0.0 and n[2] == 1.0) else self._lin(R.T @ n)
+            t_table = f32(d - (n[0] * ox + n[1] * oy + n[2] * oz)) / den
+            t_table[~(t_table > 0)] = inf
+        skin_first = t_skin <= t_table
+        t = np.where(skin_first, t_skin, t_table)
+        label = np.uint8(LABEL_TABLE) - skin_first.view(np.uint8)  # LABEL_SKIN where the skin is nearer
+        housing = self._t_housing < t
+        np.minimum(t, self._t_housing, out=t)
+        label[housing] = LABEL_HOUSING
+        label[t == inf] = LABEL_NONE
+        return t, label, x_pt, y_pt
+
+    def render(self, seq: int, stamp_s: float, T_body_p: np.ndarray, scene: SceneGeometry) -> RgbdFrame:
+        """The frame this camera sees with the probe at ``T_body_p`` (4, 4) in a ``SceneGeometry``."""
+        cfg, mode = self.cfg, self.mode
+        W, H = mode.width, mode.height
+        N = W * H
+        rng = np.random.default_rng(np.random.SeedSequence([self._seed, 301, self._index, seq]))
+        t, label, x_pt, y_pt = self.ray_depth(T_body_p, scene)
+        start = int(rng.integers(0, self.NOISE_BANK))
+        noise = self._noise[start : start + N]
+        # colour (before depth artefacts: the imager sees colour where depth drops out); the gain
+        # dims with distance (and bottoms out where nothing is hit) and carries the sensor noise
+        with np.errstate(invalid="ignore"):
+            gain = np.float32(1.32) - np.float32(1.2) * t
+        np.clip(gain, 0.6, 1.15, out=gain)
+        gain *= np.float32(1.0) + np.float32(0.02) * noise
+        tex = self.texture.sample(x_pt.reshape(H, W), y_pt.reshape(H, W)).ravel()
+        gain = np.where(label == LABEL_SKIN, gain * tex, gain)
+        g8 = (gain * np.float32(128.0)).astype(np.uint8).reshape(H, W)  # gain <= 1.15 · 1.5 · 1.1 < 2
+        base = cv2.LUT(cv2.merge([label.reshape(H, W)] * 3), self._lut)
+        color = cv2.multiply(base, cv2.merge([g8, g8, g8]), scale=1.0 / 128.0)
+        # depth
+        Z = t.reshape(H, W)
+        if cfg.flying_pixel_fraction > 0:
+            self._flying_pixels(Z, label.reshape(H, W), rng)
+        with np.errstate(invalid="ignore"):
+            Z += np.float32(cfg.depth_noise_m / REFERENCE_DEPTH_M**2) * Z * Z * noise.reshape(H, W)
+        # outside [min-Z, max range] (and inf / NaN) reads 0
+        Z[~(Z <= np.float32(cfg.max_range_m))] = 0.0
+        Z[Z < np.float32(mode.min_z_m)] = 0.0
+        if self._hole_threshold >= 0.0:
+            field = cv2.resize(
+                rng.random(self._hole_grid, dtype=np.float32), (W, H), interpolation=cv2.INTER_LINEAR
+            )
+            Z[field < np.float32(self._hole_threshold)] = 0.0
+        Z *= np.float32(1.0 / DEPTH_SCALE_M)
+        Z += np.float32(0.5)
+        return RgbdFrame(
+            camera_id=self.camera_id,
+            seq=seq,
+            stamp_s=stamp_s,
+            depth_scale_m=DEPTH_SCALE_M,
+            K=self.K.copy(),
+            depth=Z.astype(np.uint16),
+            color=color,
+        )
+
+    def _flying_pixels(self, Z: np.ndarray, label: np.ndarray, rng: np.random.Generator) -> None:
+        """Move a fraction of the pixels beside a depth jump to a depth between the two sides (in place).
+
+        Depth jumps only happen where the label changes (skin, table and housing are each convex or
+        flat), so only those neighbours are examined."""
+        far = np.float32(2.0 * self.cfg.max_range_m)
+        W = label.shape[1]
+        flat_label, flat_z = label.ravel(), Z.ravel()
+        updates = []
+        for step in (1, W):  # right neighbour, neighbour below (in the raveled image)
+            if step == 1:
+                idx = np.flatnonzero(label[:, :-1] != label[:, 1:])
+                idx += idx // (W - 1)  # (H, W-1) positions -> raveled (H, W) positions
+            else:
+                idx = np.flatnonzero(flat_label[:-W] != flat_label[W:])
+            za, zb = np.minimum(flat_z[idx], far), np.minimum(flat_z[idx + step], far)
+            keep = (np.abs(zb - za) > self.cfg.edge_jump_m) & (
+                rng.random(idx.size) < 0.5 * self.cfg.flying_pixel_fraction
+            )
+            idx, za, zb = idx[keep], za[keep], zb[keep]
+            target = np.where(zb > za, idx + step, idx)  # the pixel on the far side takes the mixed depth
+            near, farther = np.minimum(za, zb), np.maximum(za, zb)
+            updates.append(
+                (target, near + rng.uniform(0.15, 0.85, near.size).astype(np.float32) * (farther - near))
+            )
+        for target, value in updates:  # both from the unmixed depths
+            flat_z[target] = value

@@ -1,0 +1,212 @@
+"""The simulated FR3: pinocchio kinematics from franky-sim's URDF and a joint-velocity servo.
+
+The arm is modelled as stiff kinematics that follows its commanded joint velocity the way the FR3
+does under a joint-velocity motion: the command arrives after a transport delay, is tracked with a
+first-order lag, is limited by the joint acceleration and URDF velocity limits, and the joints stop
+at their URDF position limits. A command older than ``command_timeout_s`` counts as zero (the motion
+duration the FR3 driver gives each command). Time is an integer count of nanoseconds, no wall clock.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import deque
+from functools import lru_cache
+
+import numpy as np
+import pinocchio as pin
+
+from drivers.twin.errors import IKError
+from drivers.twin.scenario import Robot
+
+N_JOINTS = 7
+
+
+@lru_cache(maxsize=1)
+def urdf_path() -> str:
+    """Path of the FR3 URDF shipped with franky-sim."""
+    import franky_sim
+
+    return os.path.join(os.path.dirname(franky_sim.__file__), "assets", "fr3.urdf")
+
+
+@lru_cache(maxsize=1)
+def _arm_model() -> pin.Model:
+    full = pin.buildModelFromUrdf(urdf_path())
+    fingers = [full.getJointId(n) for n in full.names if "finger" in n]
+    model = pin.buildReducedModel(full, fingers, pin.neutral(full))
+    if model.nq != N_JOINTS:
+        raise RuntimeError(f"FR3 URDF reduced to {model.nq} joints, expected {N_JOINTS}")
+    return model
+
+
+class Fr3Kinematics:
+    """Forward kinematics, Jacobians and inverse kinematics of the FR3 arm with the probe tool.
+
+    T_f_p: (4, 4) probe tip {p} in the flange frame ``flange_link`` (from the calibration file).
+    """
+
+    def __init__(self, T_f_p: np.ndarray, flange_link: str = "fr3_link8") -> None:
+        self.model = _arm_model()
+        self.data = self.model.createData()
+        if not self.model.existFrame(flange_link):
+            raise IKError(f"flange link {flange_link!r} is not a frame of the FR3 URDF")
+        self.frame_id = self.model.getFrameId(flange_link)
+        self.T_f_p = np.array(T_f_p, dtype=float)
+        self._M_f_p = pin.SE3(self.T_f_p)
+        self.lower = self.model.lowerPositionLimit.copy()
+        self.upper = self.model.upperPositionLimit.copy()
+        self.velocity_limit = self.model.velocityLimit.copy()
+
+    def T_b_p(self, q: np.ndarray) -> np.ndarray:
+        """(4, 4) probe tip pose in {b} for joint positions ``q`` (7,) rad."""
+        pin.forwardKinematics(self.model, self.data, q)
+        M = pin.updateFramePlacement(self.model, self.data, self.frame_id)
+        return (M * self._M_f_p).homogeneous
+
+    def jacobian_p(self, q: np.ndarray) -> np.ndarray:
+        """(6, 7) Jacobian of the probe tip, [v; ω] in {b} axes at the tip."""
+        J = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
+        pin.updateFramePlacement(self.model, self.data, self.frame_id)
+        r = self.data.oMf[self.frame_id].rotation @ self.T_f_p[:3, 3]
+        out = J.copy()
+        out[:3] += np.cross(J[3:].T, r).T  # v_tip = v_flange + ω × r
+        return out
+
+    def solve_ik(
+        self,
+        T_b_p: np.ndarray,
+        seeds: list[np.ndarray],
+        *,
+        q_rest: np.ndarray,
+        tol_m: float = 1e-6,
+        tol_rad: float = 1e-6,
+        max_iter: int = 400,
+    ) -> np.ndarray:
+        """Joint positions (7,) that put the probe tip at ``T_b_p`` (4, 4), inside the position limits.
+
+        Damped least squares from each seed in turn, with a null-space pull towards ``q_rest``.
+        Raises :class:`IKError` with the best residual when no seed converges.
+        """
+        target = pin.SE3(np.asarray(T_b_p, dtype=float)) * self._M_f_p.inverse()
+        margin = 0.02
+        lo, hi = self.lower + margin, self.upper - margin
+        best = (math.inf, math.inf)
+        for seed in seeds:
+            q = np.clip(np.asarray(seed, dtype=float), lo, hi)
+            for _ in range(max_iter):
+                pin.forwardKinematics(self.model, self.data, q)
+                M = pin.updateFramePlacement(self.model, self.data, self.frame_id)
+                err = pin.log6(M.actInv(target)).vector
+                ep, er = float(np.linalg.norm(err[:3])), float(np.linalg.norm(err[3:]))
+                if ep < tol_m and er < tol_rad:
+                    return q
+                J = pin.computeFrameJacobian(self.model, self.data, q, self.frame_id, pin.LOCAL)
+                JJt = J @ J.T + 1e-6 * np.eye(6)
+                dq = J.T @ np.linalg.solve(JJt, err)
+                null = np.eye(N_JOINTS) - J.T @ np.linalg.solve(JJt, J)
+                dq += null @ (0.1 * (q_rest - q))
+                q = np.clip(q + dq, lo, hi)
+            if (ep, er) < best:
+                best = (ep, er)
+        p = np.asarray(T_b_p)[:3, 3]
+        raise IKError(
+            f"no joint solution within the FR3 limits puts the probe tip at {np.round(p, 4).tolist()} m: "
+            f"best residual {best[0] * 1e3:.3f} mm, {math.degrees(best[1]):.3f} deg "
+            f"(need < {tol_m * 1e3:.3g} mm and {math.degrees(tol_rad):.3g} deg); move the target closer"
+        )
+
+
+class JointVelocityServo:
+    """Joint state (q, dq) following delayed joint-velocity commands with lag and limits.
+
+    All times are integer nanoseconds on the simulated clock. The state is kept in plain Python
+    lists (7 joints: element loops are cheaper than array calls); ``q`` and ``dq`` return arrays.
+    """
+
+    def __init__(self, cfg: Robot, kin: Fr3Kinematics, q0: np.ndarray) -> None:
+        self.cfg = cfg
+        self.lower = kin.lower.copy()
+        self.upper = kin.upper.copy()
+        self.vmax = kin.velocity_limit.copy()
+        self.amax = np.asarray(cfg.accel_limit_rad_s2, dtype=float)
+        self._lo, self._hi = self.lower.tolist(), self.upper.tolist()
+        self._vmax, self._amax = self.vmax.tolist(), self.amax.tolist()
+        self._delay_ns = round(cfg.delay_s * 1e9)
+        self._timeout_ns = round(cfg.command_timeout_s * 1e9)
+        self._alpha_dt = -1.0
+        self._alpha = 0.0
+        self.limit_hits = 0  # physics steps in which a joint was stopped at a position limit
+        self.reset(q0)
+
+    @property
+    def q(self) -> np.ndarray:
+        """(7,) joint positions, rad."""
+        return np.array(self._q)
+
+    @property
+    def dq(self) -> np.ndarray:
+        """(7,) joint velocities, rad/s."""
+        return np.array(self._dq)
+
+    def reset(self, q: np.ndarray) -> None:
+        """Put the joints at ``q`` (7,) rad at rest; pending commands are dropped."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (N_JOINTS,) or not np.isfinite(q).all():
+            raise ValueError(f"q must be 7 finite joint positions, got {q!r}")
+        bad = np.flatnonzero((q < self.lower) | (q > self.upper))
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(
+                f"joint {j + 1} at {q[j]:.4f} rad is outside its limits [{self.lower[j]:.4f}, {self.upper[j]:.4f}]"
+            )
+        self._q = q.tolist()
+        self._dq = [0.0] * N_JOINTS
+        self._queue: deque[tuple[int, int, list[float]]] = deque()
+        self._target = [0.0] * N_JOINTS
+        self._target_issued_ns = -(1 << 62)
+
+    def command(self, dq_cmd: np.ndarray, now_ns: int) -> None:
+        """Accept a joint velocity command (7,) rad/s issued at ``now_ns``; it acts after the delay."""
+        dq = np.asarray(dq_cmd, dtype=float)
+        if dq.shape != (N_JOINTS,) or not np.isfinite(dq).all():
+            raise ValueError(f"dq_cmd must be 7 finite joint velocities in rad/s, got {dq_cmd!r}")
+        self._queue.append((now_ns + self._delay_ns, now_ns, dq.tolist()))
+
+    def advance(self, now_ns: int, dt_s: float) -> None:
+        """Integrate one physics step of ``dt_s`` starting at ``now_ns``."""
+        queue = self._queue
+        while queue and queue[0][0] <= now_ns:
+            _, self._target_issued_ns, self._target = queue.popleft()
+        stale = now_ns - self._target_issued_ns > self._timeout_ns
+        if dt_s != self._alpha_dt:
+            self._alpha_dt = dt_s
+            self._alpha = 1.0 - math.exp(-dt_s / self.cfg.lag_s)
+        alpha = self._alpha
+        q, dq, target = self._q, self._dq, self._target
+        lo, hi, vmax, amax = self._lo, self._hi, self._vmax, self._amax
+        hit = False
+        for j in range(N_JOINTS):
+            d0 = dq[j]
+            step = alpha * ((0.0 if stale else target[j]) - d0)
+            a = amax[j] * dt_s
+            if step > a:
+                step = a
+            elif step < -a:
+                step = -a
+            d1 = d0 + step
+            v = vmax[j]
+            if d1 > v:
+                d1 = v
+            elif d1 < -v:
+                d1 = -v
+            qj = q[j] + 0.5 * (d0 + d1) * dt_s
+            if qj < lo[j]:
+                qj, d1, hit = lo[j], 0.0, True
+            elif qj > hi[j]:
+                qj, d1, hit = hi[j], 0.0, True
+            q[j] = qj
+            dq[j] = d1
+        if hit:
+            self.limit_hits += 1

@@ -1,0 +1,163 @@
+"""Analytic skin surfaces: quadrics ``f(x) = xᵀAx + b·x + c`` with f > 0 outside the body.
+
+One class handles the plane, the cylinder (a limb) and the ellipsoid (a torso or a domed block):
+values, outward normals, the nearest surface point (foot point) of a few query points, and the entry
+point of many rays at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Quadric:
+    """``f(x) = xᵀAx + b·x + c`` in one frame; A (3, 3) symmetric, b (3,), c scalar; f > 0 outside."""
+
+    A: np.ndarray
+    b: np.ndarray
+    c: float
+
+    @property
+    def is_plane(self) -> bool:
+        return not np.any(self.A)
+
+    @staticmethod
+    def plane() -> Quadric:
+        """The plane z = 0, outside above."""
+        return Quadric(np.zeros((3, 3)), np.array([0.0, 0.0, 1.0]), 0.0)
+
+    @staticmethod
+    def cylinder(radius: float) -> Quadric:
+        """A cylinder along y through (0, *, -radius): its top line is z = 0.
+
+        Scaled by 1/(2 r) so that f is the signed distance to first order near the surface.
+        """
+        s = 1.0 / (2.0 * radius)
+        return Quadric(np.diag([s, 0.0, s]), np.array([0.0, 0.0, 1.0]), 0.0)
+
+    @staticmethod
+    def ellipsoid(ax: float, ay: float, az: float) -> Quadric:
+        """An ellipsoid with semi-axes (ax, ay, az) centred at (0, 0, -az): its top point is the origin.
+
+        Scaled so that f is the signed distance to first order at the top.
+        """
+        s = az / 2.0
+        return Quadric(s * np.diag([1 / ax**2, 1 / ay**2, 1 / az**2]), np.array([0.0, 0.0, 1.0]), 0.0)
+
+    def in_frame(self, T_this_new: np.ndarray) -> Quadric:
+        """The same surface in coordinates of frame {new}, where ``x_this = T_this_new · x_new``."""
+        R, p = T_this_new[:3, :3], T_this_new[:3, 3]
+        A = R.T @ self.A @ R
+        b = R.T @ (2.0 * self.A @ p + self.b)
+        c = float(p @ self.A @ p + self.b @ p + self.c)
+        return Quadric(0.5 * (A + A.T), b, c)
+
+    def value(self, P: np.ndarray) -> np.ndarray:
+        """f at points P (M, 3) -> (M,)."""
+        return ((P @ self.A) * P).sum(axis=1) + P @ self.b + self.c
+
+    def gradient(self, P: np.ndarray) -> np.ndarray:
+        """∇f at points P (M, 3) -> (M, 3) (not normalised; points out of the body)."""
+        return 2.0 * P @ self.A + self.b
+
+    def foot(self, P: np.ndarray, iterations: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Nearest surface points of P (M, 3).
+
+        Returns (X (M, 3) foot points, N (M, 3) unit outward normals at X, d (M,) signed distances,
+        positive outside). Exact for the plane and the cylinder, a few iterations for the ellipsoid.
+        """
+        P = np.asarray(P, dtype=float)
+        X = P
+        for k in range(iterations):
+            G = self.gradient(X)
+            fx = self.value(X)
+            gg = (G * G).sum(axis=1)
+            a = ((G @ self.A) * G).sum(axis=1)
+            disc = np.maximum(gg * gg - 4.0 * a * fx, 0.0)
+            s = -2.0 * fx / (gg + np.sqrt(disc))  # the root of f(X + s·G) = 0 nearest s = 0
+            X = X + s[:, None] * G
+            N = self.gradient(X)
+            N = N / np.sqrt((N * N).sum(axis=1))[:, None]
+            d = ((P - X) * N).sum(axis=1)
+            if k + 1 < iterations:
+                X = P - d[:, None] * N
+        return X, N, d
+
+    def ray_entry(self, o: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """Parameter t >= 0 where rays ``o + t·D`` enter the body; inf where they miss.
+
+        o (3,) a common origin outside the body; D (3, N) directions (any length, float32 is kept).
+        """
+        o = np.asarray(o, dtype=np.float64)
+        w = (2.0 * self.A @ o + self.b).astype(D.dtype)
+        bq = w @ D
+        cq = D.dtype.type(o @ self.A @ o + self.b @ o + self.c)
+        if cq <= 0:
+            return np.zeros(D.shape[1], dtype=D.dtype)  # the origin is inside the body
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            if self.is_plane:
+                t = -cq / bq
+                return np.where(t > 0, t, np.inf).astype(D.dtype)
+            aq = np.einsum("in,in->n", D, self.A.astype(D.dtype) @ D)
+            disc = bq * bq - 4.0 * aq * cq
+            sq = np.sqrt(np.maximum(disc, 0))
+            qq = -0.5 * (bq - sq)  # bq < 0 on every ray that can enter (both roots then positive)
+            t_near = np.minimum(qq / aq, cq / qq)
+            hit = (disc >= 0) & (bq < 0)
+            return np.where(hit, t_near, np.inf).astype(D.dtype)
+
+
+class SkinShape:
+    """The skin in its own patient frame {pt}, with a fast signed distance for the contact model.
+
+    kind: "plane" (z = 0), "cylinder" (axis along y through (0, *, -radius)) or "ellipsoid"
+    (semi-axes centred at (0, 0, -az)); the top of each is the origin with normal +z.
+    """
+
+    def __init__(
+        self, kind: str, *, radius_m: float = 0.0, semi_axes_m: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ) -> None:
+        self.kind = kind
+        if kind == "plane":
+            self.quadric = Quadric.plane()
+        elif kind == "cylinder":
+            self.quadric = Quadric.cylinder(radius_m)
+        elif kind == "ellipsoid":
+            self.quadric = Quadric.ellipsoid(*semi_axes_m)
+        else:
+            raise ValueError(f"skin shape {kind!r} is not 'plane', 'cylinder' or 'ellipsoid'")
+        self.radius_m = radius_m
+        self._alpha = np.diag(self.quadric.A).copy()
+
+    def distance(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances (M,) (positive outside) and unit outward normals (M, 3) of the nearest skin
+        points, for points X (M, 3) in {pt}. Exact for plane and cylinder; for the ellipsoid one
+        Newton step along the gradient (error of second order in distance × curvature)."""
+        if self.kind == "plane":
+            return X[:, 2].copy(), np.broadcast_to(_EZ, X.shape)
+        if self.kind == "cylinder":
+            r = self.radius_m
+            N = X * _XZ
+            N[:, 2] += r
+            rho = np.hypot(N[:, 0], N[:, 2])
+            N /= rho[:, None]
+            return rho - r, N
+        a2 = 2.0 * self._alpha
+        G = X * a2
+        G[:, 2] += 1.0
+        f = 0.5 * (G * X).sum(axis=1) + 0.5 * X[:, 2]
+        GG = G * G
+        gg = GG.sum(axis=1)
+        a = GG @ self._alpha
+        s = -2.0 * f / (gg + np.sqrt(np.maximum(gg * gg - 4.0 * a * f, 0.0)))
+        N = (X + s[:, None] * G) * a2
+        N[:, 2] += 1.0
+        N /= np.sqrt((N * N).sum(axis=1))[:, None]
+        return -s * np.sqrt(gg), N
+
+
+_EZ = np.array([0.0, 0.0, 1.0])
+_XZ = np.array([1.0, 0.0, 1.0])

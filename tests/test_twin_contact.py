@@ -1,0 +1,114 @@
+"""Contact and the wrench estimate: force rises with indentation exactly as the tissue model says,
+friction drags along the motion, the FR3-like estimate lags, is biased and noisy, pressing gives fz > 0."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.twin import Twin, load_scenario
+from drivers.twin.contact import ContactModel, face_points
+from drivers.twin.geometry import transform
+from drivers.twin.scenario import Tissue, Wrench
+from drivers.twin.surface import SkinShape
+from drivers.twin.wrench import WrenchEstimator
+
+
+@pytest.mark.parametrize("scene", ["flat", "abdomen", "forearm", "phantom"])
+def test_force_rises_with_indentation(scene: str) -> None:
+    tw = Twin(load_scenario(scene))
+    forces = []
+    for standoff in (0.01, 0.001, -0.002, -0.005, -0.01, -0.015, -0.02):
+        tw.place_probe(standoff_m=standoff)
+        tr = tw.truth()
+        forces.append(tr.force_n)
+        assert tr.in_contact == (standoff < 0)
+    assert forces[0] == 0.0 and forces[1] == 0.0
+    assert np.all(np.diff(forces[1:]) > 0), forces
+    assert forces[-1] > 5.0
+
+
+def test_flat_force_is_the_tissue_law_over_the_face() -> None:
+    tw = Twin(load_scenario("flat", ["tissue.stiffening_n_per_m2=20000"]))
+    cfg = tw.scenario.tissue
+    pts = tw.contact.points_p
+    for depth in (0.003, 0.008, 0.012):
+        tw.place_probe(standoff_m=-depth)
+        T = tw.T_body_p()  # on the plate {body} is the plate frame: z_body = height above it
+        d = np.maximum(-(pts @ T[:3, :3].T + T[:3, 3])[:, 2], 0.0)
+        assert d == pytest.approx(np.maximum(depth + pts[:, 2], 0.0), abs=1e-6)  # the face bulges to +z_p
+        expected = np.mean(cfg.stiffness_n_per_m * d + cfg.stiffening_n_per_m2 * d**2)
+        c = tw.contact_state()
+        assert c.normal_force_n == pytest.approx(expected, rel=1e-9)
+        assert tw.truth().force_n == pytest.approx(expected, rel=1e-9)
+        assert c.wrench_p[:2] == pytest.approx([0.0, 0.0], abs=1e-4)  # normal to a plane: no lateral force
+        assert np.abs(c.wrench_p[3:]).max() < 1e-6  # symmetric face: no torque about the tip
+        assert c.max_indentation_m == pytest.approx(depth, abs=1e-6)
+
+
+def test_tilted_probe_loads_one_edge_and_feels_a_torque() -> None:
+    tw = Twin(load_scenario("phantom"))
+    tw.place_probe(standoff_m=-0.003, tilt_rad=math.radians(15))
+    w = tw.contact_state().wrench_p
+    assert w[2] > 0 and abs(w[3]) > 1e-3  # the loaded edge is off the tip along y: torque about x
+
+
+def test_friction_drags_along_the_sliding_direction() -> None:
+    tissue = Tissue(
+        stiffness_n_per_m=1000.0,
+        damping_n_s_per_m=0.0,
+        friction_coefficient=0.3,
+        friction_viscous_n_s_per_m=2.0,
+    )
+    model = ContactModel(tissue, face_points(0.056, 0.018, 0.05, (7, 3)))
+    skin = SkinShape("plane")
+    R = np.diag([1.0, -1.0, -1.0])  # probe z pointing down into the plane
+    dt, v = 0.001, 0.02
+    for k in range(3):
+        state = model.evaluate(skin, transform(R, np.array([v * dt * k, 0.0, -0.01])), dt)
+    fn = state.normal_force_n
+    # sliding along +x_pt (= +x_p): the probe drags the skin along +x with μ·F_n plus the viscous part
+    expected = tissue.friction_coefficient * fn * v / math.hypot(v, tissue.friction_slip_speed_m_s)
+    expected += tissue.friction_viscous_n_s_per_m * v
+    assert state.wrench_p[0] == pytest.approx(expected, rel=1e-6)
+    assert state.wrench_p[2] == pytest.approx(fn, rel=1e-9)
+
+
+def test_wrench_estimate_lags_and_carries_bias_and_noise() -> None:
+    cfg = Wrench(
+        lag_s=0.01,
+        noise_force_n=0.2,
+        noise_torque_nm=0.01,
+        bias_force_n=0.6,
+        bias_torque_nm=0.03,
+        payload_error_kg=0.05,
+    )
+    est = WrenchEstimator(cfg, seed=4)
+    assert np.linalg.norm(est.bias_p[:3]) == pytest.approx(0.6) and np.linalg.norm(
+        est.bias_p[3:]
+    ) == pytest.approx(0.03)
+    step = np.array([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+    for _ in range(10):  # 10 ms = one time constant
+        est.update(step, 0.001)
+    assert est.filtered[2] == pytest.approx(5.0 * (1 - math.exp(-1.0)), rel=1e-9)
+    R_down = np.diag([1.0, -1.0, -1.0])
+    R_side = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    gravity = est.payload_wrench_p(R_down)[:3]
+    assert gravity == pytest.approx([0.0, 0.0, -0.05 * 9.81])  # changes with the orientation:
+    assert est.payload_wrench_p(R_side)[:3] == pytest.approx([-0.05 * 9.81, 0.0, 0.0])
+    samples = np.array([est.estimate(R_down, k) for k in range(4000)])
+    assert samples[:, :3].std(axis=0) == pytest.approx([0.2] * 3, rel=0.1)
+    assert samples.mean(axis=0)[:3] == pytest.approx(est.filtered[:3] + est.bias_p[:3] + gravity, abs=0.02)
+    assert np.array_equal(est.estimate(R_down, 17), est.estimate(R_down, 17))  # a step's sample is fixed
+
+
+def test_robot_state_wrench_says_pressing_is_positive_fz() -> None:
+    tw = Twin(load_scenario("phantom", ["wrench.bias_force_n=0.0", "wrench.payload_error_kg=0.0"]))
+    tw.place_probe(standoff_m=-0.006)
+    fz = np.mean(
+        [tw.robot_state().wrench_p[2] for _ in range(1)]
+        + [(tw.step(0.001, None), tw.robot_state().wrench_p[2])[1] for _ in range(500)]
+    )
+    assert fz == pytest.approx(tw.truth().force_n, abs=0.05) and fz > 3.0
