@@ -100,3 +100,34 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
         probe=dict(data.get("probe", {})),
         source=str(p),
     )
+
+
+ROBOT_LIMITS = STATIC_DIR / "robot" / "fr3_limits.json"
+
+
+@dataclass(frozen=True)
+class RobotLimits:
+    """FR3 joint limits, (7,) each: positions (rad), velocities (rad/s), accelerations (rad/s²)."""
+
+    q_min: np.ndarray
+    q_max: np.ndarray
+    dq_max: np.ndarray
+    ddq_max: np.ndarray
+
+
+def load_robot_limits(path: str | Path | None = None) -> RobotLimits:
+    """Read the FR3 datasheet limits (default ``static/robot/fr3_limits.json``)."""
+    p = Path(path) if path is not None else ROBOT_LIMITS
+    try:
+        data = json.loads(p.read_text())
+    except (FileNotFoundError, json.JSONDecodeError) as exc:
+        raise CalibrationError(f"robot limits file {str(p)!r} cannot be read: {exc}") from None
+    out = {}
+    for key in ("q_min_rad", "q_max_rad", "dq_max_rad_s", "ddq_max_rad_s2"):
+        v = np.asarray(data.get(key), dtype=np.float64)
+        if v.shape != (7,) or not np.isfinite(v).all():
+            raise CalibrationError(f"{p}: {key} must be 7 finite numbers, got {data.get(key)!r}")
+        out[key] = v
+    if not (out["q_min_rad"] < out["q_max_rad"]).all() or (out["dq_max_rad_s"] <= 0).any():
+        raise CalibrationError(f"{p}: need q_min < q_max and positive velocity limits")
+    return RobotLimits(out["q_min_rad"], out["q_max_rad"], out["dq_max_rad_s"], out["ddq_max_rad_s2"])

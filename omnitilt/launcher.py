@@ -109,6 +109,10 @@ class Launcher:
 
     def _start(self, child: _Child) -> None:
         env = dict(os.environ)
+        # one BLAS thread per process: several processes share two cores, and threaded BLAS on small
+        # matrices is much slower under that contention
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
+        env.setdefault("OMP_NUM_THREADS", "1")
         env.update(child.spec.env)
         env["PYTHONUNBUFFERED"] = "1"
         child.proc = subprocess.Popen(

@@ -8,6 +8,10 @@ from pathlib import Path
 
 import pytest
 
+# one BLAS thread: the suite shares two cores with the processes it starts
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 ARTIFACTS = Path(
     os.environ.get("OMNITILT_TEST_ARTIFACTS", Path(__file__).resolve().parent.parent / "artifacts")
 )

@@ -13,12 +13,12 @@ import numpy as np
 import pinocchio as pin
 
 from backend.control.errors import ControlConfigError
+from bus.calibration import load_robot_limits
 
 ARM_JOINTS = tuple(f"fr3_joint{i}" for i in range(1, 8))
 
 # FR3 joint acceleration limit, rad/s² (Franka's FR3 joint-space limit table lists 10 rad/s² for every
 # joint); the URDF carries position and velocity limits but no accelerations.
-FR3_DDQ_MAX_RAD_S2 = np.full(7, 10.0)
 
 TIP_FRAME = "probe_tip"
 
@@ -47,9 +47,9 @@ class RobotModel:
             ``static/calibration/default.json``.
 
     Attributes:
-        q_min, q_max: (7,) joint position limits, rad (from the URDF).
-        dq_max: (7,) joint velocity limits, rad/s (from the URDF).
-        ddq_max: (7,) joint acceleration limits, rad/s² (FR3 datasheet, 10 rad/s² each).
+        q_min, q_max: (7,) joint position limits, rad (FR3 datasheet, static/robot/fr3_limits.json).
+        dq_max: (7,) joint velocity limits, rad/s (FR3 datasheet).
+        ddq_max: (7,) joint acceleration limits, rad/s² (FR3 datasheet).
         T_f_p: (4, 4) probe tip in the flange frame.
     """
 
@@ -91,10 +91,11 @@ class RobotModel:
         self._model = model
         self._data = model.createData()
         self._tip = model.getFrameId(TIP_FRAME)
-        self.q_min = np.array(model.lowerPositionLimit, dtype=np.float64)
-        self.q_max = np.array(model.upperPositionLimit, dtype=np.float64)
-        self.dq_max = np.array(model.velocityLimit, dtype=np.float64)
-        self.ddq_max = FR3_DDQ_MAX_RAD_S2.copy()
+        limits = load_robot_limits()  # the FR3 datasheet, tighter than the URDF
+        self.q_min = np.maximum(np.array(model.lowerPositionLimit, dtype=np.float64), limits.q_min)
+        self.q_max = np.minimum(np.array(model.upperPositionLimit, dtype=np.float64), limits.q_max)
+        self.dq_max = np.minimum(np.array(model.velocityLimit, dtype=np.float64), limits.dq_max)
+        self.ddq_max = limits.ddq_max.copy()
 
     @property
     def q_home(self) -> np.ndarray:

@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 import pinocchio as pin
 
+from bus.calibration import load_robot_limits
 from drivers.twin.errors import IKError
 from drivers.twin.scenario import Robot
 
@@ -55,9 +56,10 @@ class Fr3Kinematics:
         self.frame_id = self.model.getFrameId(flange_link)
         self.T_f_p = np.array(T_f_p, dtype=float)
         self._M_f_p = pin.SE3(self.T_f_p)
-        self.lower = self.model.lowerPositionLimit.copy()
-        self.upper = self.model.upperPositionLimit.copy()
-        self.velocity_limit = self.model.velocityLimit.copy()
+        limits = load_robot_limits()  # the FR3 datasheet, tighter than the URDF
+        self.lower = np.maximum(self.model.lowerPositionLimit, limits.q_min)
+        self.upper = np.minimum(self.model.upperPositionLimit, limits.q_max)
+        self.velocity_limit = np.minimum(self.model.velocityLimit, limits.dq_max)
 
     def T_b_p(self, q: np.ndarray) -> np.ndarray:
         """(4, 4) probe tip pose in {b} for joint positions ``q`` (7,) rad."""
