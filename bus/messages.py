@@ -504,7 +504,7 @@ def encode(msg: Message) -> bytes:
     }
     hb = json.dumps(header, separators=(",", ":"), allow_nan=True).encode()
     parts: list[bytes | memoryview] = [MAGIC, _HEADER_LEN.pack(len(hb)), hb]
-    parts.extend(memoryview(a.reshape(-1).view(np.uint8)) for _, a in arrays)
+    parts.extend(memoryview(a.reshape(-1).view(np.uint8)) for _, a in arrays)  # type: ignore[arg-type]
     return b"".join(parts)
 
 
