@@ -1,0 +1,670 @@
+"""The backend core: perception, workflow, control, safety and scoring assembled over plain messages.
+
+Both shells drive this one class (DESIGN.md section 2): the live shell (``backend.service``) from zenoh
+threads and the wall clock, the lockstep shell (``backend.lockstep``) on a simulated clock. The core
+does no I/O and reads no clock: every entry point takes ``now_s``, the caller's time in seconds on the
+same clock as the message stamps.
+
+Inputs (``on_*``, ``command``) are thread-safe: one lock guards the state. ``perceive`` and ``score``
+hold it only to take their inputs and to store their results, so the heavy work runs beside the
+control loop. ``control_step`` runs workflow → controller → safety supervisor and returns the command
+the robot must execute; the supervisor's decision always wins.
+
+Event kinds (``drain_events``): "transition" (data: from_state, to_state, reason), "sweep_result"
+(sweep_id, axis, tilts_deg, targets_deg, scores, settled, best_deg, best_score, fixed_deg, score_kind),
+"lock" (the stored target: R_n_a, x_axis_b, tilt_deg, inplane_deg, force_n, source, exam, view),
+"setpoint", "preset", "enable", "disable", "surface_stale", "surface_fresh", "liveliness" (name,
+alive), "safety" (action, latched, reasons) and "safety_clear".
+"""
+
+from __future__ import annotations
+
+import bisect
+import collections
+import dataclasses
+import math
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from backend.config import BackendConfig
+from backend.control import Controller, ControlOutput, ControlTarget, RobotModel, tilt_angles
+from backend.control.errors import ControlError
+from backend.perception import NormalFilter, Perception, PerceptionResult
+from backend.safety import SafetyDecision, SafetyInputs, SafetySupervisor
+from backend.scoring import fan_roi_mask, score_intensity, score_s4c
+from backend.workflow import Observation, PresetStore, Refused, Workflow
+from bus.calibration import Calibration, load_calibration
+from bus.keys import DRIVER_NAMES
+from bus.messages import (
+    BmodeFrame,
+    Command,
+    CommandReply,
+    ControlStatus,
+    Event,
+    ImageScore,
+    JointVelocityCommand,
+    RgbdFrame,
+    RobotState,
+    SurfaceEstimate,
+    TeleopTwist,
+)
+
+# stream name -> the driver whose liveliness token vouches for it
+STREAMS: dict[str, str] = {
+    "robot": "robot",
+    "camera-left": "camera-left",
+    "camera-right": "camera-right",
+    "ultrasound": "ultrasound",
+    "teleop": "spacemouse",
+}
+CAMERA_STREAM = {"left": "camera-left", "right": "camera-right"}
+NAN3 = np.full(3, np.nan)
+
+
+class CoreError(RuntimeError):
+    """A call that the core cannot serve (an input of the wrong kind); names the value and what is right."""
+
+
+class StreamMeter:
+    """Arrival times of one input stream: rate over a sliding window and age of the newest arrival."""
+
+    def __init__(self, window_s: float) -> None:
+        self.window_s = window_s
+        self.arrivals: collections.deque[float] = collections.deque()
+        self.count = 0
+
+    def add(self, now_s: float) -> None:
+        self.arrivals.append(now_s)
+        self.count += 1
+        while self.arrivals and self.arrivals[0] < now_s - self.window_s:
+            self.arrivals.popleft()
+
+    def last_s(self) -> float | None:
+        return self.arrivals[-1] if self.arrivals else None
+
+    def age_s(self, now_s: float) -> float:
+        """Seconds since the newest arrival (infinity before the first)."""
+        last = self.last_s()
+        return math.inf if last is None else max(0.0, now_s - last)
+
+    def rate_hz(self, now_s: float) -> float:
+        """Arrivals per second over the window ending now (0 when fewer than two arrivals in it)."""
+        recent = [t for t in self.arrivals if t >= now_s - self.window_s]
+        if len(recent) < 2:
+            return 0.0
+        span = recent[-1] - recent[0]
+        return (len(recent) - 1) / span if span > 0 else 0.0
+
+
+@dataclass(frozen=True)
+class _Surface:
+    """The newest valid surface: outward normal (3,) in {b}, the camera stamp behind it (s), the fit."""
+
+    normal_b: np.ndarray
+    stamp_s: float
+    estimate: SurfaceEstimate
+
+
+def _json_safe(value: Any) -> Any:
+    """Plain JSON for Event / CommandReply data: arrays to lists, non-finite floats to None."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+class BackendCore:
+    """The one backend core (see the module docstring).
+
+    Args:
+        cfg: the configuration tree; None means every default.
+        calibration: a :class:`~bus.calibration.Calibration`, a calibration file path or name, or None
+            for ``static/calibration/default.json``.
+        presets_dir: where view presets are saved and loaded; None means ``static/presets``.
+    """
+
+    def __init__(
+        self,
+        cfg: BackendConfig | None = None,
+        *,
+        calibration: Calibration | str | Path | None = None,
+        presets_dir: str | Path | None = None,
+    ) -> None:
+        self.cfg = cfg if cfg is not None else BackendConfig()
+        if not isinstance(calibration, Calibration):
+            calibration = load_calibration(calibration)
+        self.calibration = calibration
+        self.model = RobotModel(calibration=calibration)
+        self.perception = Perception(self.cfg.perception, calibration)
+        self.controller = Controller(self.cfg.control, self.model)
+        self.supervisor = SafetySupervisor(self.cfg.safety, self.model)
+        cc = self.cfg.control
+        self.workflow = Workflow(
+            self.cfg.workflow,
+            PresetStore(presets_dir),
+            force_range_n=(cc.force_setpoint_min_n, cc.force_setpoint_max_n),
+            contact_force_n=cc.contact_threshold_n,
+            check_target=self._check_target,
+            exam=self.cfg.core.exam,
+            view=self.cfg.core.view,
+        )
+        self._lock = threading.RLock()
+        cc = self.cfg.core
+        self._meters = {name: StreamMeter(cc.rate_window_s) for name in STREAMS}
+        self._alive: dict[str, bool] = {}
+        self._robot: RobotState | None = None
+        self._poses: collections.deque[tuple[float, np.ndarray]] = collections.deque()
+        self._frames: dict[str, collections.deque[RgbdFrame]] = {
+            "left": collections.deque(maxlen=4),
+            "right": collections.deque(maxlen=4),
+        }
+        self._last_pair_stamp = -math.inf
+        self._bmode: BmodeFrame | None = None
+        self._last_bmode_seq: tuple[float, int] | None = None
+        self._teleop: TeleopTwist | None = None
+        self._teleop_arrival = -math.inf
+        self._surface: _Surface | None = None
+        self._estimate: SurfaceEstimate | None = None
+        self._tilts: collections.deque[tuple[float, float, float]] = collections.deque()
+        self._out: ControlOutput | None = None
+        self._out_normal: np.ndarray | None = None
+        self._decision: SafetyDecision | None = None
+        self._safety_codes: tuple[str, ...] = ()
+        self._estop = False
+        self._loop: dict[str, Any] = {}
+        self._events: list[Event] = []
+        self._last_event = ""
+        self._seq = collections.Counter()
+        self._rois: dict[tuple[Any, ...], np.ndarray] = {}
+        tau = self.cfg.core.normal_filter_tau_s
+        self._normal_filter = NormalFilter(tau) if tau > 0.0 else None
+
+    # ----------------------------------------------------------------------------------------------
+    # helpers
+
+    def _check_target(self, target: ControlTarget) -> str | None:
+        reason = self.supervisor.check_target(target)
+        return None if reason is None else reason.text
+
+    def _next_seq(self, kind: str) -> int:
+        self._seq[kind] += 1
+        return self._seq[kind]
+
+    def _event(self, now_s: float, kind: str, text: str, data: dict[str, Any] | None = None) -> None:
+        ev = Event(
+            seq=self._next_seq("event"),
+            stamp_s=max(0.0, now_s),
+            kind=kind,
+            text=text,
+            data=_json_safe(data or {}),
+        )
+        self._events.append(ev)
+        self._last_event = text
+
+    def _flush_workflow_events(self) -> None:
+        for wev in self.workflow.drain():
+            self._event(wev.t_s, wev.kind, wev.text, wev.data)
+
+    # ----------------------------------------------------------------------------------------------
+    # inputs
+
+    def on_rgbd(self, frame: RgbdFrame, now_s: float) -> None:
+        """A camera frame arrived (``camera_id`` "left" or "right")."""
+        stream = CAMERA_STREAM.get(frame.camera_id)
+        if stream is None:
+            raise CoreError(f"camera_id {frame.camera_id!r} is not one of {sorted(CAMERA_STREAM)}")
+        with self._lock:
+            self._meters[stream].add(now_s)
+            self._frames[frame.camera_id].append(frame)
+
+    def on_robot_state(self, state: RobotState, now_s: float) -> None:
+        """A robot state arrived; its pose is kept to place camera frames taken at its stamp."""
+        with self._lock:
+            self._meters["robot"].add(now_s)
+            self._robot = state
+            self._poses.append((state.stamp_s, state.T_b_p))
+            horizon = state.stamp_s - self.cfg.core.pose_history_s
+            while self._poses and self._poses[0][0] < horizon:
+                self._poses.popleft()
+
+    def on_bmode(self, frame: BmodeFrame, now_s: float) -> None:
+        """A B-mode frame arrived; :meth:`score` scores the newest one."""
+        with self._lock:
+            self._meters["ultrasound"].add(now_s)
+            self._bmode = frame
+
+    def on_teleop(self, twist: TeleopTwist, now_s: float) -> None:
+        """An operator teleop twist arrived (lateral velocity in {b}); it expires after teleop_timeout_s."""
+        with self._lock:
+            self._meters["teleop"].add(now_s)
+            self._teleop = twist
+            self._teleop_arrival = now_s
+
+    def on_liveliness(self, name: str, alive: bool, now_s: float) -> None:
+        """A driver's liveliness token appeared (alive) or vanished."""
+        with self._lock:
+            before = self._alive.get(name)
+            self._alive[name] = bool(alive)
+            if before is not None and before != alive:
+                self._event(
+                    now_s,
+                    "liveliness",
+                    f"driver {name} {'is back' if alive else 'lost'}",
+                    {"name": name, "alive": bool(alive)},
+                )
+
+    def command(self, cmd: Command, now_s: float) -> CommandReply:
+        """Apply one command; the reply says accepted, or refused and why (a refusal changes nothing)."""
+        with self._lock:
+            obs = self._observe(now_s)
+            try:
+                data = self.workflow.command(cmd.name, dict(cmd.args), obs)
+            except Refused as exc:
+                self._flush_workflow_events()
+                return CommandReply(name=cmd.name, accepted=False, reason=str(exc), state=self.workflow.state)
+            if cmd.name == "estop":
+                self._estop = True
+            elif cmd.name == "reset":
+                self._estop = False
+                self.supervisor.reset()
+            self._flush_workflow_events()
+            return CommandReply(
+                name=cmd.name, accepted=True, state=self.workflow.state, data=_json_safe(data)
+            )
+
+    def set_loop_stats(self, stats: dict) -> None:
+        """The live shell's loop statistics (period, jitter, latency), reported in ``status().loop``."""
+        with self._lock:
+            self._loop = _json_safe(dict(stats))
+
+    # ----------------------------------------------------------------------------------------------
+    # perception
+
+    def _newest_pair(self) -> tuple[RgbdFrame, RgbdFrame] | None:
+        tol = self.cfg.core.pair_tolerance_s
+        for left in reversed(self._frames["left"]):
+            for right in reversed(self._frames["right"]):
+                if abs(left.stamp_s - right.stamp_s) <= tol:
+                    return left, right
+        return None
+
+    def _pose_at(self, stamp_s: float) -> np.ndarray | None:
+        """T_b_p (4, 4) of the robot state nearest to ``stamp_s`` within pose_max_gap_s, else None."""
+        if not self._poses:
+            return None
+        stamps = [s for s, _ in self._poses]
+        i = bisect.bisect_left(stamps, stamp_s)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - stamp_s))
+        if abs(stamps[best] - stamp_s) > self.cfg.core.pose_max_gap_s:
+            return None
+        return self._poses[best][1]
+
+    def perceive(self, now_s: float) -> SurfaceEstimate | None:
+        """Fit the surface to the newest left+right pair if it is new; None when there is nothing new.
+
+        The pair's robot pose is the state nearest the cameras' stamp. The returned estimate is
+        invalid (with its reason) when perception refuses the pair; the control loop keeps using the
+        newest valid normal and knows its age.
+        """
+        with self._lock:
+            pair = self._newest_pair()
+            if pair is None or max(pair[0].stamp_s, pair[1].stamp_s) <= self._last_pair_stamp:
+                return None
+            stamp = max(pair[0].stamp_s, pair[1].stamp_s)
+            self._last_pair_stamp = stamp
+            T_b_p = self._pose_at(0.5 * (pair[0].stamp_s + pair[1].stamp_s))
+            seq = self._next_seq("surface")
+        if T_b_p is None:
+            est = self._invalid_estimate(
+                seq,
+                stamp,
+                f"no robot state within {self.cfg.core.pose_max_gap_s * 1000:.0f} ms of the camera stamp",
+            )
+        else:
+            result = self.perception.process({"left": pair[0], "right": pair[1]}, T_b_p)
+            est = self._estimate_from(seq, stamp, result)
+        with self._lock:
+            self._estimate = est
+            if est.valid:
+                self._surface = _Surface(normal_b=est.normal_b.copy(), stamp_s=stamp, estimate=est)
+        return est
+
+    def _invalid_estimate(self, seq: int, stamp: float, reason: str) -> SurfaceEstimate:
+        last = self._surface.estimate if self._surface is not None else None
+        return SurfaceEstimate(
+            seq=seq,
+            stamp_s=stamp,
+            valid=False,
+            reason=reason[:512],
+            cloud_b=np.zeros((0, 3), np.float32),
+            cloud_rgb=np.zeros((0, 3), np.uint8),
+            T_b_l=last.T_b_l if last is not None else np.eye(4),
+            coeffs=last.coeffs if last is not None else np.zeros(6),
+            normal_b=last.normal_b if last is not None else np.zeros(3),
+            tip_b=last.tip_b if last is not None else np.zeros(3),
+        )
+
+    def _estimate_from(self, seq: int, stamp: float, result: PerceptionResult) -> SurfaceEstimate:
+        cloud = np.ascontiguousarray(result.cloud_b, dtype=np.float32).reshape(-1, 3)
+        rgb = np.ascontiguousarray(result.cloud_rgb, dtype=np.uint8).reshape(-1, 3)
+        compute = float(sum(result.timings.values()))
+        fit = result.fit
+        if fit is None:
+            est = self._invalid_estimate(seq, stamp, str(result.error))
+            return dataclasses.replace(est, cloud_b=cloud, cloud_rgb=rgb, compute_s=compute)
+        normal = np.asarray(fit.normal, dtype=np.float64)
+        if self._normal_filter is not None:
+            normal = self._normal_filter.update(normal, stamp)
+        return SurfaceEstimate(
+            seq=seq,
+            stamp_s=stamp,
+            valid=True,
+            model=fit.model,
+            cloud_b=cloud,
+            cloud_rgb=rgb,
+            T_b_l=np.asarray(fit.T_b_l, dtype=np.float64),
+            coeffs=np.asarray(fit.coeffs, dtype=np.float64).reshape(6),
+            normal_b=normal,
+            tip_b=np.asarray(fit.tip_on_surface_b, dtype=np.float64),
+            patch_radius_m=float(fit.patch_radius_m),
+            rmse_m=float(fit.rmse_m),
+            n_inliers=int(fit.n_inliers),
+            n_points=int(fit.n_points),
+            compute_s=compute,
+        )
+
+    # ----------------------------------------------------------------------------------------------
+    # scoring
+
+    def _roi(self, frame: BmodeFrame) -> np.ndarray:
+        key = (frame.pixels.shape, tuple(frame.fan.tolist()))
+        roi = self._rois.get(key)
+        if roi is None:
+            w = self.cfg.workflow
+            roi = fan_roi_mask(
+                frame.pixels.shape,
+                frame.fan,
+                r_min_frac=w.roi_r_min_frac,
+                r_max_frac=w.roi_r_max_frac,
+                half_angle_frac=w.roi_half_angle_frac,
+            )
+            self._rois = {key: roi}
+        return roi
+
+    def _tilt_at(self, stamp_s: float) -> tuple[float, float]:
+        """(tilt, inplane) rad measured by the control step nearest ``stamp_s`` (NaN outside history)."""
+        if not self._tilts:
+            return math.nan, math.nan
+        stamps = [s for s, _, _ in self._tilts]
+        if stamp_s < stamps[0] or stamp_s > stamps[-1] + 0.1:
+            return math.nan, math.nan
+        i = bisect.bisect_left(stamps, stamp_s)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - stamp_s))
+        return self._tilts[best][1], self._tilts[best][2]
+
+    def score(self, now_s: float) -> ImageScore | None:
+        """Score the newest B-mode frame if it is new (eq. 11 or eq. 6 on the fan ROI); else None.
+
+        The score carries the normal-relative angles at which the frame was taken and, when a sweep
+        counts the frame, that sweep's id.
+        """
+        with self._lock:
+            frame = self._bmode
+            if frame is None or (frame.stamp_s, frame.seq) == self._last_bmode_seq:
+                return None
+            self._last_bmode_seq = (frame.stamp_s, frame.seq)
+            roi = self._roi(frame)
+            tilt, inplane = self._tilt_at(frame.stamp_s)
+        wcfg = self.cfg.workflow
+        intensity = float(score_intensity(frame.pixels, roi))
+        if wcfg.score == "s4c":
+            value = float(score_s4c(frame.pixels, roi, wcfg.s4c_alpha).score)
+        else:
+            value = intensity
+        with self._lock:
+            sweep_id = self.workflow.on_score(frame.stamp_s, tilt, inplane, value)
+            self._flush_workflow_events()
+            return ImageScore(
+                seq=self._next_seq("score"),
+                stamp_s=max(0.0, now_s),
+                frame_stamp_s=frame.stamp_s,
+                tilt_rad=tilt,
+                inplane_rad=inplane,
+                score=value,
+                intensity=intensity,
+                sweep_id=sweep_id,
+            )
+
+    # ----------------------------------------------------------------------------------------------
+    # control
+
+    def _observe(self, now_s: float) -> Observation:
+        state = self._robot
+        if state is None:
+            return Observation(
+                t_s=now_s,
+                force_n=math.nan,
+                tip_b=NAN3,
+                a_b=NAN3,
+                x_b=NAN3,
+                normal_b=None,
+                tilt_rad=math.nan,
+                inplane_rad=math.nan,
+                surface_age_s=math.inf,
+            )
+        T = state.T_b_p
+        a_b, x_b = T[:3, 2].copy(), T[:3, 0].copy()
+        normal = self._surface.normal_b if self._surface is not None else None
+        tilt, inplane = math.nan, math.nan
+        out = self._out
+        if (
+            normal is not None
+            and out is not None
+            and self._out_normal is normal
+            and math.isfinite(out.tilt_rad)
+        ):
+            # the previous step's angles against this same normal (one control period old)
+            tilt, inplane = out.tilt_rad, out.inplane_rad
+        elif normal is not None:
+            try:
+                tilt, inplane = tilt_angles(a_b, normal, x_b)
+            except ControlError:
+                normal = None
+        return Observation(
+            t_s=now_s,
+            force_n=float(state.wrench_p[2]),
+            tip_b=T[:3, 3].copy(),
+            a_b=a_b,
+            x_b=x_b,
+            normal_b=normal,
+            tilt_rad=float(tilt),
+            inplane_rad=float(inplane),
+            surface_age_s=now_s - self._surface.stamp_s if normal is not None and self._surface else math.inf,
+        )
+
+    def _stream_report(self, now_s: float) -> dict[str, dict[str, Any]]:
+        return {
+            name: {
+                "rate_hz": meter.rate_hz(now_s),
+                "age_s": meter.age_s(now_s),
+                "alive": bool(self._alive.get(STREAMS[name], False)),
+            }
+            for name, meter in self._meters.items()
+        }
+
+    def _teleop_v(self, now_s: float) -> np.ndarray:
+        if self._teleop is None or now_s - self._teleop_arrival > self.cfg.core.teleop_timeout_s:
+            return np.zeros(3)
+        return np.asarray(self._teleop.v_b, dtype=np.float64)
+
+    def control_step(self, now_s: float) -> JointVelocityCommand:
+        """One control period: workflow target → controller (eqs. 7–10) → safety supervisor → command."""
+        with self._lock:
+            obs = self._observe(now_s)
+            target = self.workflow.step(obs)
+            state = self._robot
+            surface = self._surface
+            source = surface.stamp_s if surface is not None else 0.0
+            if state is None:
+                self._flush_workflow_events()
+                return JointVelocityCommand(
+                    seq=self._next_seq("command"),
+                    stamp_s=max(0.0, now_s),
+                    dq=np.zeros(7),
+                    source_stamp_s=source,
+                )
+            try:
+                out = self.controller.step(
+                    t=now_s,
+                    state=state,
+                    normal_b=surface.normal_b if surface is not None else None,
+                    target=target,
+                    teleop_v_b=self._teleop_v(now_s),
+                )
+            except ControlError as exc:
+                self.workflow.on_safety(now_s, True, f"controller refused the step: {exc}")
+                self._flush_workflow_events()
+                return JointVelocityCommand(
+                    seq=self._next_seq("command"),
+                    stamp_s=max(0.0, now_s),
+                    dq=np.zeros(7),
+                    source_stamp_s=source,
+                )
+            decision = self.supervisor.check(self._safety_inputs(now_s, state), out, target)
+            self._out = out
+            self._out_normal = surface.normal_b if surface is not None else None
+            self._decision = decision
+            self._note_safety(now_s, decision)
+            self._tilts.append((now_s, float(out.tilt_rad), float(out.inplane_rad)))
+            horizon = now_s - self.cfg.core.tilt_history_s
+            while self._tilts and self._tilts[0][0] < horizon:
+                self._tilts.popleft()
+            self._flush_workflow_events()
+            return JointVelocityCommand(
+                seq=self._next_seq("command"),
+                stamp_s=max(0.0, now_s),
+                dq=np.asarray(decision.dq, dtype=np.float64),
+                source_stamp_s=source,
+            )
+
+    def _safety_inputs(self, now_s: float, state: RobotState) -> SafetyInputs:
+        watched = self.cfg.safety.stream_kinds
+        return SafetyInputs(
+            t=now_s,
+            force_n=float(np.linalg.norm(state.wrench_p[:3])),
+            q=state.q,
+            T_b_p=state.T_b_p,
+            tilt_target_rad=self.workflow.target_tilt_rad,
+            stream_age_s={name: self._meters[name].age_s(now_s) for name in watched if name in self._meters},
+            alive={name: up for name, up in self._alive.items() if name in DRIVER_NAMES},
+            estop=self._estop,
+        )
+
+    def _note_safety(self, now_s: float, decision: SafetyDecision) -> None:
+        codes = tuple(sorted(r.code for r in decision.reasons))
+        if codes != self._safety_codes:
+            self._safety_codes = codes
+            if codes:
+                text = "; ".join(f"{r.action}: {r.text}" for r in decision.reasons)
+                self._event(
+                    now_s,
+                    "safety",
+                    text,
+                    {
+                        "action": decision.action,
+                        "latched": bool(decision.latched),
+                        "reasons": [
+                            {"code": r.code, "action": r.action, "text": r.text} for r in decision.reasons
+                        ],
+                    },
+                )
+            else:
+                self._event(now_s, "safety_clear", "no active safety reaction", {})
+        if decision.latched:
+            self.workflow.on_safety(now_s, True, "; ".join(r.text for r in decision.reasons))
+
+    # ----------------------------------------------------------------------------------------------
+    # reporting
+
+    def status(self, now_s: float) -> ControlStatus:
+        """Workflow state, setpoints, measured angles and force, streams, loop statistics and safety."""
+        with self._lock:
+            out = self._out
+            state = self._robot
+            surface = self._surface
+            decision = self._decision
+            return ControlStatus(
+                seq=self._next_seq("status"),
+                stamp_s=max(0.0, now_s),
+                state=self.workflow.state,
+                enabled=self.workflow.enabled,
+                force_n=float(state.wrench_p[2]) if state is not None else math.nan,
+                force_setpoint_n=float(self.workflow.force_setpoint_n),
+                tilt_rad=float(out.tilt_rad) if out is not None else math.nan,
+                tilt_target_rad=float(self.workflow.target_tilt_rad),
+                inplane_rad=float(out.inplane_rad) if out is not None else math.nan,
+                a_cur=np.asarray(out.a_cur, dtype=np.float64) if out is not None else NAN3,
+                a_des=np.asarray(out.a_des, dtype=np.float64) if out is not None else NAN3,
+                normal_b=surface.normal_b if surface is not None else NAN3,
+                surface_age_s=now_s - surface.stamp_s if surface is not None else math.inf,
+                streams=_json_safe(self._stream_report(now_s)),
+                loop=dict(self._loop),
+                safety=[{"code": r.code, "action": r.action, "text": r.text} for r in decision.reasons]
+                if decision is not None
+                else [],
+                last_event=self._last_event[:1024],
+            )
+
+    def drain_events(self) -> list[Event]:
+        """Workflow transitions, sweep results, locks and safety reactions since the last call."""
+        with self._lock:
+            self._flush_workflow_events()
+            out, self._events = self._events, []
+            return out
+
+    @property
+    def last_output(self) -> ControlOutput | None:
+        """The controller's output of the newest control step (for recording)."""
+        with self._lock:
+            return self._out
+
+    @property
+    def last_decision(self) -> SafetyDecision | None:
+        """The supervisor's decision of the newest control step (for recording)."""
+        with self._lock:
+            return self._decision
+
+    @property
+    def robot_state(self) -> RobotState | None:
+        """The newest robot state (None before the first)."""
+        with self._lock:
+            return self._robot
+
+    @property
+    def surface_in_use(self) -> tuple[np.ndarray, float] | None:
+        """(normal_b (3,), camera stamp s) of the newest valid surface the control step uses, or None."""
+        with self._lock:
+            return (self._surface.normal_b, self._surface.stamp_s) if self._surface is not None else None
+
+    @property
+    def last_event(self) -> str:
+        """Text of the newest event."""
+        with self._lock:
+            return self._last_event
+
+    @property
+    def surface(self) -> SurfaceEstimate | None:
+        """The newest surface estimate, valid or not."""
+        with self._lock:
+            return self._estimate

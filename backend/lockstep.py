@@ -1,0 +1,360 @@
+"""The lockstep shell: the simulated twin and the backend core stepped together on a simulated clock.
+
+Each control period (default 1 ms) the shell
+
+1. delivers what the twin's devices produced, at their own rates: the robot state, the two camera
+   frames (handed to the core ``perception_latency_s`` after capture, then ``core.perceive``), and the
+   B-mode frame (then ``core.score``);
+2. runs ``core.control_step`` and steps the twin by one period with the commanded joint velocities.
+
+It runs as fast as the CPU allows and records a time series of truth and estimates into numpy arrays
+(:class:`Recording`) for experiments and tests. The same core code runs in the live shell.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from backend.core import BackendCore
+from backend.safety import ACTIONS
+from backend.workflow import STATES
+from bus.messages import (
+    Command,
+    CommandReply,
+    Event,
+    ImageScore,
+    JointVelocityCommand,
+    RgbdFrame,
+    SurfaceEstimate,
+)
+
+SAFETY_ACTIONS = ACTIONS  # the supervisor's reactions, in the order the recording codes them
+# the parts of a lockstep step whose wall time is accumulated in ``Lockstep.timings``
+TIMED = (
+    "robot_state",
+    "camera_render",
+    "perceive",
+    "bmode_render",
+    "score",
+    "control_step",
+    "record",
+    "twin_step",
+)
+DRIVERS = ("robot", "camera-left", "camera-right", "ultrasound")  # the drivers the twin stands in for
+
+
+class LockstepError(RuntimeError):
+    """A lockstep run that cannot proceed (bad period, a wait that timed out); says what and why."""
+
+
+@dataclass(frozen=True)
+class LockstepConfig:
+    """control_period_s: simulated control period (s). perception_latency_s: camera capture to the
+    frames reaching the core (s; transport and queueing, the core's compute is extra in live).
+    record_period_s: sampling period of the recorded time series (s; a multiple of the control period).
+    """
+
+    control_period_s: float = 0.001
+    perception_latency_s: float = 0.015
+    record_period_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not 1e-4 <= self.control_period_s <= 0.02:
+            raise LockstepError(f"control_period_s {self.control_period_s} must lie in [1e-4, 0.02] s")
+        if self.perception_latency_s < 0.0:
+            raise LockstepError(f"perception_latency_s {self.perception_latency_s} must be >= 0")
+        if self.record_period_s < self.control_period_s:
+            raise LockstepError(
+                f"record_period_s {self.record_period_s} must be >= control_period_s {self.control_period_s}"
+            )
+
+
+# recorded channels: name -> width (1 = scalar)
+CHANNELS: dict[str, int] = {
+    "t": 1,
+    "truth_tilt": 1,
+    "truth_inplane": 1,
+    "truth_normal": 3,
+    "truth_force": 1,
+    "in_contact": 1,
+    "est_tilt": 1,
+    "est_inplane": 1,
+    "est_normal": 3,
+    "force": 1,
+    "force_setpoint": 1,
+    "target_tilt": 1,
+    "surface_age": 1,
+    "state": 1,
+    "safety": 1,
+    "a_cur": 3,
+    "tip": 3,
+    "dq_norm": 1,
+}
+
+
+@dataclass
+class Recording:
+    """A lockstep run's time series (one row per record period) plus its discrete outputs.
+
+    Arrays (length T): t (s); truth_tilt, truth_inplane (rad, the twin's true normal-relative angles);
+    truth_normal (T, 3) in {b}; truth_force (N); in_contact (0/1); est_tilt, est_inplane (rad, relative
+    to the estimated normal, as the controller saw them); est_normal (T, 3) in {b} (the normal in use);
+    force (N, measured along the probe axis); force_setpoint (N); target_tilt (rad, NaN when none);
+    surface_age (s); state (index into ``backend.workflow.STATES``); safety (index into
+    ``SAFETY_ACTIONS``); a_cur (T, 3) probe axis in {b}; tip (T, 3) probe tip in {b} (m); dq_norm (rad/s).
+    scores: one row per scored B-mode frame: [stamp, frame_stamp, tilt, inplane, score, intensity,
+    sweep_id, truth_tilt]. events: every core event. surfaces: one row per perceived pair:
+    [camera stamp, valid, rmse_m, n_inliers, compute_s].
+    """
+
+    arrays: dict[str, np.ndarray]
+    scores: np.ndarray
+    events: list[Event]
+    surfaces: np.ndarray
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.arrays[name]
+
+    def window(self, t0: float, t1: float) -> np.ndarray:
+        """Boolean mask of the samples with t0 <= t < t1."""
+        t = self.arrays["t"]
+        return (t >= t0) & (t < t1)
+
+    def state_names(self) -> list[str]:
+        return [STATES[int(i)] for i in self.arrays["state"]]
+
+    def save(self, path: str) -> None:
+        """Write every array to one ``.npz`` file (events as JSON text)."""
+        import json
+
+        from bus.messages import to_dict
+
+        np.savez_compressed(
+            path,
+            **self.arrays,
+            scores=self.scores,
+            surfaces=self.surfaces,
+            events=np.array(json.dumps([to_dict(e) for e in self.events])),
+        )
+
+
+class Lockstep:
+    """Steps ``twin`` and ``core`` together (see the module docstring).
+
+    Args:
+        twin: a ``drivers.twin.Twin`` (its ``t``, ``step``, ``robot_state``, ``camera_frames``,
+            ``bmode``, ``truth`` and rates ``robot_hz``, ``camera_hz``, ``bmode_hz``).
+        core: the backend core to drive.
+        cfg: periods and latency.
+        on_event: called with every core event as it happens (progress lines, tests).
+
+    Attributes:
+        timings: wall time (s) spent in each part of the step (see ``TIMED``), for speed reports.
+        wall_s: wall time (s) spent in :meth:`run` / :meth:`run_until`.
+    """
+
+    def __init__(
+        self,
+        twin: Any,
+        core: BackendCore,
+        cfg: LockstepConfig | None = None,
+        *,
+        on_event: Callable[[Event], None] | None = None,
+    ) -> None:
+        self.twin = twin
+        self.core = core
+        self.cfg = cfg if cfg is not None else LockstepConfig()
+        self.on_event = on_event
+        self.dt = self.cfg.control_period_s
+        self._dq = np.zeros(7)
+        t0 = float(twin.t)
+        self._next_robot = t0
+        self._next_camera = t0
+        self._next_bmode = t0
+        self._pending: collections.deque[tuple[float, list[RgbdFrame]]] = collections.deque()
+        self._rows: dict[str, list[Any]] = {k: [] for k in CHANNELS}
+        self._next_record = t0
+        self.timings: dict[str, float] = dict.fromkeys(TIMED, 0.0)
+        self._scores: list[list[float]] = []
+        self._surfaces: list[list[float]] = []
+        self._events: list[Event] = []
+        self.last_command: JointVelocityCommand | None = None
+        self.last_score: ImageScore | None = None
+        self.last_surface: SurfaceEstimate | None = None
+        self.steps = 0
+        self.wall_s = 0.0
+        for name in DRIVERS:
+            core.on_liveliness(name, True, t0)
+
+    @property
+    def t(self) -> float:
+        """The simulated clock (s): the twin's time."""
+        return float(self.twin.t)
+
+    @property
+    def events(self) -> list[Event]:
+        return list(self._events)
+
+    def command(self, command: str, /, **args: Any) -> CommandReply:
+        """Send one command (with its keyword arguments) to the core at the current simulated time."""
+        reply = self.core.command(Command(name=command, args=args), self.t)
+        self._collect_events()
+        return reply
+
+    def _collect_events(self) -> None:
+        for ev in self.core.drain_events():
+            self._events.append(ev)
+            if self.on_event is not None:
+                self.on_event(ev)
+
+    # ----------------------------------------------------------------------------------------------
+
+    def step(self) -> None:
+        """One control period: deliver due sensor data, run the core, advance the twin by one period."""
+        twin, core, cost = self.twin, self.core, self.timings
+        clock = time.perf_counter
+        t = float(twin.t)
+        eps = 1e-9
+        w0 = clock()
+        if t + eps >= self._next_robot:
+            core.on_robot_state(twin.robot_state(), t)
+            self._next_robot += 1.0 / twin.robot_hz
+        w1 = clock()
+        cost["robot_state"] += w1 - w0
+        if t + eps >= self._next_camera:
+            self._pending.append((t + self.cfg.perception_latency_s, twin.camera_frames()))
+            self._next_camera += 1.0 / twin.camera_hz
+            w2 = clock()
+            cost["camera_render"] += w2 - w1
+            w1 = w2
+        while self._pending and self._pending[0][0] <= t + eps:
+            _, frames = self._pending.popleft()
+            for frame in frames:
+                core.on_rgbd(frame, t)
+            est = core.perceive(t)
+            if est is not None:
+                self.last_surface = est
+                self._surfaces.append(
+                    [est.stamp_s, float(est.valid), est.rmse_m, est.n_inliers, est.compute_s]
+                )
+            w2 = clock()
+            cost["perceive"] += w2 - w1
+            w1 = w2
+        if t + eps >= self._next_bmode:
+            core.on_bmode(twin.bmode(), t)
+            self._next_bmode += 1.0 / twin.bmode_hz
+            w2 = clock()
+            cost["bmode_render"] += w2 - w1
+            sc = core.score(t)
+            if sc is not None:
+                self.last_score = sc
+                self._scores.append(
+                    [
+                        sc.stamp_s,
+                        sc.frame_stamp_s,
+                        sc.tilt_rad,
+                        sc.inplane_rad,
+                        sc.score,
+                        sc.intensity,
+                        sc.sweep_id,
+                        twin.truth().tilt_rad,
+                    ]
+                )
+            w1 = clock()
+            cost["score"] += w1 - w2
+        cmd = core.control_step(t)
+        self.last_command = cmd
+        self._dq = np.asarray(cmd.dq, dtype=np.float64)
+        w2 = clock()
+        cost["control_step"] += w2 - w1
+        if t + eps >= self._next_record:
+            self._record(t)
+            self._next_record += self.cfg.record_period_s
+        self._collect_events()
+        w3 = clock()
+        cost["record"] += w3 - w2
+        twin.step(self.dt, self._dq)
+        cost["twin_step"] += clock() - w3
+        self.steps += 1
+
+    def _record(self, t: float) -> None:
+        core = self.core
+        truth = self.twin.truth()
+        out = core.last_output
+        decision = core.last_decision
+        state = core.robot_state
+        surface = core.surface_in_use
+        rows = self._rows
+        rows["t"].append(t)
+        rows["truth_tilt"].append(truth.tilt_rad)
+        rows["truth_inplane"].append(truth.inplane_rad)
+        rows["truth_normal"].append(truth.normal_b)
+        rows["truth_force"].append(truth.force_n)
+        rows["in_contact"].append(float(truth.in_contact))
+        rows["est_tilt"].append(out.tilt_rad if out is not None else math.nan)
+        rows["est_inplane"].append(out.inplane_rad if out is not None else math.nan)
+        rows["est_normal"].append(surface[0] if surface is not None else np.full(3, np.nan))
+        rows["force"].append(float(state.wrench_p[2]) if state is not None else math.nan)
+        rows["force_setpoint"].append(core.workflow.force_setpoint_n)
+        rows["target_tilt"].append(core.workflow.target_tilt_rad)
+        rows["surface_age"].append(t - surface[1] if surface is not None else math.inf)
+        rows["state"].append(float(STATES.index(core.workflow.state)))
+        action = decision.action if decision is not None else "none"
+        rows["safety"].append(float(SAFETY_ACTIONS.index(action)))
+        rows["a_cur"].append(state.T_b_p[:3, 2] if state is not None else np.full(3, np.nan))
+        rows["tip"].append(state.T_b_p[:3, 3] if state is not None else np.full(3, np.nan))
+        rows["dq_norm"].append(float(np.linalg.norm(self._dq)))
+
+    # ----------------------------------------------------------------------------------------------
+
+    def run(self, duration_s: float) -> None:
+        """Step for ``duration_s`` simulated seconds."""
+        self.run_until(lambda: False, duration_s, require=False)
+
+    def run_until(self, done: Callable[[], bool], timeout_s: float, *, require: bool = True) -> float:
+        """Step until ``done()`` is true (checked every period) or ``timeout_s`` simulated seconds pass.
+
+        Returns the simulated time it took. With ``require`` a timeout raises :class:`LockstepError`
+        naming the workflow state and the last event.
+        """
+        start = self.t
+        n = round(timeout_s / self.dt)
+        wall = time.perf_counter()
+        try:
+            for _ in range(n):
+                if done():
+                    return self.t - start
+                self.step()
+        finally:
+            self.wall_s += time.perf_counter() - wall
+        if done():
+            return self.t - start
+        if require:
+            raise LockstepError(
+                f"condition not met within {timeout_s:.2f} s simulated (state {self.core.workflow.state!r}, "
+                f"last event {self.core.last_event!r})"
+            )
+        return self.t - start
+
+    def wait_state(self, state: str, timeout_s: float) -> float:
+        """Step until the workflow is in ``state``; returns the simulated time it took."""
+        if state not in STATES:
+            raise LockstepError(f"state {state!r} is not one of {list(STATES)}")
+        return self.run_until(lambda: self.core.workflow.state == state, timeout_s)
+
+    def recording(self) -> Recording:
+        """The time series so far as numpy arrays."""
+        arrays: dict[str, np.ndarray] = {}
+        for name, width in CHANNELS.items():
+            data = np.asarray(self._rows[name], dtype=np.float64)
+            arrays[name] = data.reshape(-1, width) if width > 1 else data.reshape(-1)
+        scores = np.asarray(self._scores, dtype=np.float64).reshape(-1, 8)
+        surfaces = np.asarray(self._surfaces, dtype=np.float64).reshape(-1, 5)
+        return Recording(arrays=arrays, scores=scores, events=list(self._events), surfaces=surfaces)

@@ -1,0 +1,173 @@
+"""The backend core on hand-fed inputs: stream bookkeeping, camera pairing, scoring, commands, status,
+events, and the supervisor's reactions reaching the workflow and the command."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from backend.core import BackendCore, CoreError, StreamMeter
+from bus.messages import Command, decode
+from drivers.twin import Twin, load_scenario
+
+DRIVERS = ("robot", "camera-left", "camera-right", "ultrasound")
+
+
+@pytest.fixture(scope="module")
+def twin() -> Twin:
+    tw = Twin(load_scenario("flat", ["seed=1"]))
+    tw.place_probe(standoff_m=-0.0015)  # pressing a little: in contact from the start
+    return tw
+
+
+@pytest.fixture
+def core(tmp_path) -> BackendCore:
+    c = BackendCore(presets_dir=tmp_path)
+    for name in DRIVERS:
+        c.on_liveliness(name, True, 0.0)
+    return c
+
+
+def feed(core: BackendCore, twin: Twin, t: float, *, cameras: bool = True, bmode: bool = False) -> None:
+    """Everything the twin's devices would deliver at time t (stamps moved to t)."""
+    core.on_robot_state(dataclasses.replace(twin.robot_state(), stamp_s=t), t)
+    if cameras:
+        for f in twin.camera_frames():
+            core.on_rgbd(dataclasses.replace(f, stamp_s=t), t)
+    if bmode:
+        core.on_bmode(dataclasses.replace(twin.bmode(), stamp_s=t), t)
+
+
+def cmd(core: BackendCore, name: str, t: float, **args):
+    return core.command(Command(name=name, args=args), t)
+
+
+def test_stream_meter_rate_and_age():
+    m = StreamMeter(window_s=1.0)
+    assert m.age_s(5.0) == math.inf and m.rate_hz(5.0) == 0.0
+    for k in range(31):
+        m.add(10.0 + k / 30.0)
+    assert m.rate_hz(11.0) == pytest.approx(30.0)
+    assert m.age_s(11.5) == pytest.approx(0.5)
+    assert m.rate_hz(13.0) == 0.0  # nothing in the window any more
+
+
+def test_perceive_pairs_by_stamp_and_once(core, twin):
+    frames = twin.camera_frames()
+    core.on_robot_state(dataclasses.replace(twin.robot_state(), stamp_s=1.0), 1.0)
+    left = next(f for f in frames if f.camera_id == "left")
+    right = next(f for f in frames if f.camera_id == "right")
+    core.on_rgbd(dataclasses.replace(left, stamp_s=1.0), 1.0)
+    core.on_rgbd(dataclasses.replace(right, stamp_s=1.05), 1.05)  # 50 ms apart: not a pair
+    assert core.perceive(1.06) is None
+    core.on_rgbd(dataclasses.replace(right, stamp_s=1.004), 1.06)
+    est = core.perceive(1.07)
+    assert est is not None and est.valid, est.reason if est else None
+    assert est.stamp_s == pytest.approx(1.004)
+    assert np.degrees(np.arccos(est.normal_b @ np.array([0.0, 0.0, 1.0]))) < 1.5
+    assert 0 < len(est.cloud_b) <= core.cfg.perception.display_points
+    assert decode(est.encode()).normal_b.tolist() == est.normal_b.tolist()  # a valid bus message
+    assert core.perceive(1.08) is None  # the same pair is not fitted twice
+    assert core.surface_in_use is not None and core.surface_in_use[1] == pytest.approx(1.004)
+
+
+def test_pair_without_a_robot_pose_near_its_stamp_is_refused(core, twin):
+    core.on_robot_state(dataclasses.replace(twin.robot_state(), stamp_s=0.5), 0.5)
+    for f in twin.camera_frames():
+        core.on_rgbd(dataclasses.replace(f, stamp_s=2.0), 2.0)
+    est = core.perceive(2.0)
+    assert est is not None and not est.valid
+    assert "no robot state within 10 ms" in est.reason
+    assert core.surface_in_use is None
+
+
+def test_unknown_camera_is_an_error(core, twin):
+    frame = dataclasses.replace(twin.camera_frames()[0], camera_id="top")
+    with pytest.raises(CoreError, match="'top' is not one of"):
+        core.on_rgbd(frame, 0.0)
+
+
+def test_control_step_without_robot_state_is_zero(core):
+    out = core.control_step(0.1)
+    assert out.dq.tolist() == [0.0] * 7 and out.source_stamp_s == 0.0
+
+
+def test_status_reports_streams_state_and_loop(core, twin):
+    for k in range(20):
+        feed(core, twin, 1.0 + k * 0.01, cameras=k % 3 == 0)
+        core.control_step(1.0 + k * 0.01)
+    core.set_loop_stats({"rate_hz": 999.0, "latency_s": float("nan")})
+    st = core.status(1.2)
+    assert st.state == "idle" and st.enabled is False
+    assert st.streams["robot"]["rate_hz"] == pytest.approx(100.0)
+    assert st.streams["robot"]["alive"] is True and st.streams["teleop"]["alive"] is False
+    assert st.streams["camera-left"]["age_s"] == pytest.approx(1.2 - 1.18)
+    assert st.loop == {"rate_hz": 999.0, "latency_s": None}
+    decode(st.encode())  # valid on the bus
+
+
+def test_score_carries_the_tilt_of_its_frame(core, twin):
+    t = 1.0
+    feed(core, twin, t, bmode=True)
+    core.perceive(t)
+    assert core.score(t) is not None  # no control history yet: tilt unknown
+    for k in range(1, 40):
+        feed(core, twin, t + k * 0.001, cameras=False)
+        core.control_step(t + k * 0.001)
+    core.on_bmode(dataclasses.replace(twin.bmode(), stamp_s=t + 0.02), t + 0.039)
+    sc = core.score(t + 0.04)
+    assert sc is not None and sc.frame_stamp_s == pytest.approx(t + 0.02)
+    assert abs(math.degrees(sc.tilt_rad)) < 1.5 and 0.0 <= sc.score <= 1.0 and sc.sweep_id == 0
+    assert core.score(t + 0.05) is None  # nothing new
+
+
+def test_shell_commands_are_refused_by_the_core(core):
+    for name in ("record_start", "record_stop", "status"):
+        reply = cmd(core, name, 0.0)
+        assert not reply.accepted and "live backend service" in reply.reason
+
+
+def test_estop_zeroes_the_next_command_and_reset_clears(core, twin):
+    t = 1.0
+    feed(core, twin, t)
+    core.perceive(t)
+    assert cmd(core, "enable", t).accepted
+    assert cmd(core, "approach", t).accepted  # already pressing: straight to contact
+    for k in range(1, 60):
+        feed(core, twin, t + k * 0.001, cameras=False)
+        out = core.control_step(t + k * 0.001)
+    assert core.workflow.state == "contact"
+    assert np.abs(out.dq).max() > 0.0
+    assert cmd(core, "estop", 1.06).accepted
+    feed(core, twin, 1.061, cameras=False)
+    assert core.control_step(1.061).dq.tolist() == [0.0] * 7
+    st = core.status(1.061)
+    assert st.state == "estop" and [r["code"] for r in st.safety] == ["estop"]
+    assert not cmd(core, "enable", 1.062).accepted
+    assert cmd(core, "reset", 1.063).accepted
+    feed(core, twin, 1.064, cameras=False)
+    core.control_step(1.064)
+    assert core.status(1.064).safety == []
+    events = core.drain_events()
+    kinds = [e.kind for e in events]
+    assert "safety" in kinds and "safety_clear" in kinds
+    assert [e.seq for e in events] == sorted(e.seq for e in events)
+    assert core.drain_events() == []
+
+
+def test_lost_driver_stops_and_faults(core, twin):
+    t = 1.0
+    feed(core, twin, t)
+    core.perceive(t)
+    cmd(core, "enable", t)
+    cmd(core, "approach", t)
+    core.control_step(t)
+    core.on_liveliness("camera-right", False, t + 0.001)
+    feed(core, twin, t + 0.002, cameras=False)
+    assert core.control_step(t + 0.002).dq.tolist() == [0.0] * 7
+    assert core.workflow.state == "fault"
+    texts = " ".join(e.text for e in core.drain_events())
+    assert "driver camera-right lost" in texts and "Lost connection to camera-right" in texts

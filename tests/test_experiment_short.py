@@ -1,0 +1,71 @@
+"""Short versions of the three experiments, end to end through their command-line entry points."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from omnitilt.experiments import flat, phantom, respiration
+
+
+def run(module, tmp_path, *argv: str) -> tuple[int, dict]:
+    out = tmp_path / "result.json"
+    code = module.main([*argv, "-q", "--json", str(out), "--plots", str(tmp_path / "plots")])
+    return code, json.loads(out.read_text())
+
+
+def test_flat_two_targets(tmp_path):
+    code, res = run(
+        flat, tmp_path, "--targets", "25", "-12", "--hold-s", "2.0", "--steady-s", "0.5", "--return-s", "1.0"
+    )
+    assert code in (0, 1)
+    s = res["summary"]
+    assert s["targets"] == 2 and s["settled"] == 2
+    assert s["contact_held"] and s["safety_trips"] == []
+    for trial in res["trials"]:
+        assert trial["estimated"]["abs_error_deg"] < 0.2  # the controller holds the commanded angle
+        assert trial["truth"]["abs_error_deg"] < 1.0  # the estimated normal is close to the true one
+        assert trial["truth"]["settling_s"] <= 1.5
+        assert trial["truth"]["std_deg"] <= 0.05
+    assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+        "flat_run.png",
+        "flat_tilt_responses.png",
+    ]
+
+
+def test_phantom_sweep_finds_the_true_tilt(tmp_path):
+    code, res = run(
+        phantom,
+        tmp_path,
+        "--start-deg",
+        "16",
+        "--range-deg",
+        "6",
+        "--step-deg",
+        "1",
+        "--track-s",
+        "1.5",
+        "--final-s",
+        "1.0",
+        "--set",
+        "phantom.s4c_tilt_deg=19",
+    )
+    assert res["true_s4c_deg"] == 19.0
+    assert res["selected_deg"] == pytest.approx(19.0, abs=1.0)
+    assert res["recovered_deg"] == pytest.approx(res["selected_deg"], abs=1.0)
+    assert res["sweep"]["targets_deg"] == pytest.approx([float(a) for a in range(16, 23)])
+    assert res["force_error_n"][1] <= 0.3
+    assert [p["state"] for p in res["phases"]] == ["approach", "contact", "sweep", "lock", "recover", "track"]
+    assert code == 0
+
+
+def test_respiration_short(tmp_path):
+    code, res = run(
+        respiration, tmp_path, "--duration-s", "2.5", "--transition-s", "1.0", "--expert-deg", "30"
+    )
+    assert res["locked_tilt_deg"] == pytest.approx(30.0, abs=1.0)
+    assert abs(res["tilt_error_deg"][0]) <= 0.5 and res["tilt_error_deg"][1] <= 1.0
+    assert res["contact_held"] and res["safety_trips"] == []
+    assert res["normal_spread_deg"]["peak_to_peak"] > 0.5
+    assert code in (0, 1)

@@ -1,0 +1,103 @@
+"""The whole system on the twin, as a user starts it: ``omnitilt sim`` brings up the twin, the backend
+and the console; ``omnitilt status --json`` sees every stream flowing and every driver alive; the
+console answers over HTTP; Ctrl-C stops everything and leaves no process behind."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+import psutil
+import pytest
+
+from tests.conftest import free_port
+
+pytestmark = pytest.mark.slow
+
+
+def _status(bus: str) -> dict:
+    out = subprocess.run(
+        [sys.executable, "-m", "omnitilt.cli", "status", "--json", "--bus", bus, "--timeout", "10"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_omnitilt_sim_runs_streams_and_stops_cleanly(tmp_path) -> None:
+    bus = f"tcp/127.0.0.1:{free_port()}"
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "omnitilt.cli",
+            "sim",
+            "--bus",
+            bus,
+            "--port",
+            str(port),
+            "--scenario",
+            "flat",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=tmp_path,
+    )
+    log: list[str] = []
+    reader = threading.Thread(target=lambda: log.extend(proc.stdout or []), daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + 120
+        while (
+            not any("in a browser" in ln or "exited with" in ln for ln in log) and time.monotonic() < deadline
+        ):
+            time.sleep(0.1)
+        assert any("all children ready" in ln for ln in log), "".join(log[-30:])
+        url = next(ln for ln in log if "in a browser" in ln).split("open ", 1)[1].split()[0]
+        assert url == f"http://127.0.0.1:{port}/"
+        with urllib.request.urlopen(url, timeout=10) as page:
+            assert page.status == 200
+
+        children = [p.pid for p in psutil.Process(proc.pid).children(recursive=True)]
+        assert len(children) >= 3
+        deadline = time.monotonic() + 60
+        while True:
+            report = _status(bus)
+            streams = report["status"]["streams"]
+            flowing = {n for n, s in streams.items() if (s.get("rate_hz") or 0) > 0}
+            if {
+                "robot",
+                "camera-left",
+                "camera-right",
+                "ultrasound",
+            } <= flowing or time.monotonic() > deadline:
+                break
+            time.sleep(1.0)
+        assert {"robot", "camera-left", "camera-right", "ultrasound"} <= flowing, streams
+        for name in ("robot", "camera-left", "camera-right", "ultrasound"):
+            assert report["liveliness"].get(name) is True, report["liveliness"]
+        assert report["status"]["state"] == "idle"
+        assert report["status"]["loop"]["rate_hz"] > 0
+        assert report["status"]["safety"] == [] or all("text" in r for r in report["status"]["safety"])
+
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(30) == 0
+        gone = time.monotonic() + 10
+        while any(
+            psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in children
+        ):
+            assert time.monotonic() < gone, "a child of omnitilt sim outlived it"
+            time.sleep(0.1)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
