@@ -1,0 +1,102 @@
+"""What the console asks the backend for, besides the streams: the bounds it enforces on targets
+(so sliders are bounded as the backend bounds them) and the B-mode scoring ROI (so the outline shows
+what is really scored). Both come from the ``status`` command's reply data, polled every few seconds.
+
+Expected reply data entries (absent entries are reported on screen, never guessed)::
+
+    "limits": {"force_setpoint_n": {"min": 1.0, "max": 15.0, "value": 7.0},
+               "target_tilt_deg": {"min": -60.0, "max": 60.0},
+               "sweep_range_deg": {"min": -120.0, "max": 120.0, "value": 30.0},
+               "sweep_step_deg":  {"min": 0.2, "max": 10.0, "value": 1.0}}
+    "roi": {"apex_row_px": ..., "apex_col_px": ..., "r_min_px": ..., "r_max_px": ..., "half_angle_rad": ...}
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+from app.bmode import FanRoi, RoiError
+
+log = logging.getLogger("omnitilt.console")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """A bounded numeric control: min, max, step and initial value (display units)."""
+
+    lo: float
+    hi: float
+    step: float
+    initial: float
+
+
+STEPS = {"force_setpoint_n": 0.1, "target_tilt_deg": 0.5, "sweep_range_deg": 1.0, "sweep_step_deg": 0.1}
+
+
+def parse_bounds(name: str, data: Any) -> Bounds | None:
+    """One ``limits`` entry as :class:`Bounds`, or None (logged) when it is malformed."""
+    if not isinstance(data, dict):
+        log.warning("backend limit %s is not an object: %r", name, data)
+        return None
+    lo, hi = data.get("min"), data.get("max")
+    ok = all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in (lo, hi))
+    if not ok or not lo < hi:
+        log.warning("backend limit %s needs finite min < max, got %r", name, data)
+        return None
+    value = data.get("value", 0.0 if lo <= 0.0 <= hi else lo)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        value = lo
+    return Bounds(float(lo), float(hi), STEPS.get(name, (hi - lo) / 100.0), float(value))
+
+
+class BackendInfo:
+    """The newest limits and ROI reported by the backend. Thread-safe."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._limits: dict[str, Bounds] = {}
+        self._roi: FanRoi | None = None
+        self._roi_problem = "the backend has not reported its scoring ROI"
+        self.version = 0
+
+    def bounds(self, name: str) -> Bounds | None:
+        with self._lock:
+            return self._limits.get(name)
+
+    @property
+    def roi(self) -> FanRoi | None:
+        with self._lock:
+            return self._roi
+
+    @property
+    def roi_problem(self) -> str:
+        """Why no ROI is drawn ("" when one is)."""
+        with self._lock:
+            return self._roi_problem
+
+    def update(self, data: dict[str, Any]) -> bool:
+        """Take a status reply's data; returns True when the limits changed (widgets need rebuilding)."""
+        limits: dict[str, Bounds] = {}
+        raw = data.get("limits")
+        if isinstance(raw, dict):
+            for name, entry in raw.items():
+                b = parse_bounds(str(name), entry)
+                if b is not None:
+                    limits[str(name)] = b
+        roi, problem = None, "the backend has not reported its scoring ROI"
+        if "roi" in data:
+            try:
+                roi, problem = FanRoi.from_json(data["roi"]), ""
+            except RoiError as exc:
+                problem = f"the backend's ROI cannot be drawn: {exc}"
+        with self._lock:
+            changed = limits != self._limits
+            self._limits = limits
+            self._roi, self._roi_problem = roi, problem
+            if changed:
+                self.version += 1
+        return changed
