@@ -37,20 +37,25 @@ class Bounds:
 STEPS = {"force_setpoint_n": 0.1, "target_tilt_deg": 0.5, "sweep_range_deg": 1.0, "sweep_step_deg": 0.1}
 
 
+def _finite(value: Any) -> float | None:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        return None
+    return float(value)
+
+
 def parse_bounds(name: str, data: Any) -> Bounds | None:
     """One ``limits`` entry as :class:`Bounds`, or None (logged) when it is malformed."""
     if not isinstance(data, dict):
         log.warning("backend limit %s is not an object: %r", name, data)
         return None
-    lo, hi = data.get("min"), data.get("max")
-    ok = all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in (lo, hi))
-    if not ok or not lo < hi:
+    lo, hi = _finite(data.get("min")), _finite(data.get("max"))
+    if lo is None or hi is None or not lo < hi:
         log.warning("backend limit %s needs finite min < max, got %r", name, data)
         return None
-    value = data.get("value", 0.0 if lo <= 0.0 <= hi else lo)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        value = lo
-    return Bounds(float(lo), float(hi), STEPS.get(name, (hi - lo) / 100.0), float(value))
+    value = _finite(data.get("value"))
+    if value is None:
+        value = 0.0 if lo <= 0.0 <= hi else lo
+    return Bounds(lo, hi, STEPS.get(name, (hi - lo) / 100.0), value)
 
 
 class BackendInfo:

@@ -80,7 +80,11 @@ def render_bmode(
     """
     h, w = pixels.shape
     scale = min(1.0, max_width_px / w)
-    img = pixels if scale == 1.0 else cv2.resize(pixels, (round(w * scale), round(h * scale)), cv2.INTER_AREA)
+    img = (
+        pixels
+        if scale == 1.0
+        else cv2.resize(pixels, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
+    )
     rgb = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     apex = (float(fan[0]) * scale, float(fan[1]) * scale)
     cv2.polylines(

@@ -12,7 +12,7 @@ import numpy as np
 from app.quadric import height_in_fit_frame, to_fit_frame
 
 BYTES_PER_POINT = 9
-COLOURINGS = ("backend", "height", "fit residual")
+COLOURINGS = ("texture", "height", "fit residual")
 
 
 def point_budget(bytes_per_s: float, rate_hz: float, *, max_points: int) -> int:

@@ -5,9 +5,30 @@ the live 3D scene, the B-mode picture and the plots from its own threads at disp
 every command through ``Bus.request(Command(...))`` to the backend's queryable, showing the reply.
 Bus callbacks only store the newest message: a slow or stalled browser never delays the bus.
 
-Access: viser has no authentication, so the console adds roles (:mod:`app.roles`). It binds
-127.0.0.1 unless ``--host`` says otherwise; to reach it from another machine, keep it on loopback and
-put a TLS reverse proxy in front (or bind an interface explicitly and proxy that).
+Access: viser has no authentication, so the console adds roles (:mod:`app.roles`): every browser is
+an observer until it presents the operator or supervisor token; command widgets exist only in a
+signed-in browser's own GUI and every callback re-checks the role and the control lease server-side;
+every command is appended to the audit log. viser's "share" tunnel is refused.
+
+Remote supervision: the console binds 127.0.0.1 unless ``--host`` says otherwise. Keep it there and
+let a TLS reverse proxy on the same machine carry browsers from the network (tokens and images then
+travel encrypted). With nginx, for example::
+
+    server {
+        listen 443 ssl;
+        ssl_certificate     /etc/ssl/omnitilt.crt;
+        ssl_certificate_key /etc/ssl/omnitilt.key;
+        location / {
+            proxy_pass http://127.0.0.1:8080;
+            proxy_http_version 1.1;
+            proxy_set_header Upgrade $http_upgrade;      # viser talks over a websocket
+            proxy_set_header Connection "upgrade";
+            proxy_read_timeout 1h;
+        }
+    }
+
+``--host 0.0.0.0`` (or an interface address) serves the network directly, in clear text: the console
+warns at start.
 """
 
 from __future__ import annotations

@@ -172,7 +172,8 @@ class LiveState:
         bus.watch_alive(self.on_alive)
 
     def _store_fn(self, name: str) -> Callable[[m.Message], None]:
-        extra = {"status": self._on_status, "score": self._on_score}.get(name)
+        extras: dict[str, Callable[[Any], None]] = {"status": self._on_status, "score": self._on_score}
+        extra = extras.get(name)
 
         def store(msg: m.Message) -> None:
             now = self._clock()

@@ -47,7 +47,7 @@ class ClientPanel:
         gui = client.gui
         self._reply = gui.add_html("", order=1.0)
         with gui.add_folder("Display", order=20.0, expand_by_default=False):
-            colouring = gui.add_dropdown("Point colours", COLOURINGS, initial_value="backend")
+            colouring = gui.add_dropdown("Point colours", COLOURINGS, initial_value="texture")
 
             @colouring.on_update
             def _(_: viser.GuiEvent) -> None:

@@ -125,7 +125,7 @@ def _decimated_meshes(urdf_xml: str, assets: Path) -> list[LinkMesh]:
         v = np.asarray(m.vertices) @ T[:3, :3].T + T[:3, 3]
         material = getattr(mesh.visual, "material", None)
         rgba = getattr(material, "main_color", None)
-        color = tuple(int(c) for c in rgba[:3]) if rgba is not None else (230, 230, 230)
+        color = (int(rgba[0]), int(rgba[1]), int(rgba[2])) if rgba is not None else (230, 230, 230)
         out.append(LinkMesh(str(link), v.astype(np.float32), np.asarray(m.triangles, np.uint32), color))
     return out
 
@@ -145,7 +145,7 @@ def load_fr3_arm() -> ArmModel:
                         str(data[f"link{k}"]),
                         data[f"v{k}"],
                         data[f"f{k}"],
-                        tuple(int(c) for c in data[f"c{k}"]),  # type: ignore[arg-type]
+                        (int(data[f"c{k}"][0]), int(data[f"c{k}"][1]), int(data[f"c{k}"][2])),
                     )
                     for k in range(n)
                 ]
@@ -165,7 +165,7 @@ def load_fr3_arm() -> ArmModel:
         try:
             cache.parent.mkdir(parents=True, exist_ok=True)
             tmp = cache.with_suffix(".tmp.npz")
-            np.savez_compressed(tmp, **arrays)
+            np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
             tmp.replace(cache)
         except OSError as exc:
             log.warning("could not cache the robot meshes at %s: %s", cache, exc)

@@ -172,7 +172,7 @@ class SceneView:
         self._sphere = _unit_sphere()
 
     # -- per-client cloud ----------------------------------------------------------------------------
-    def add_client(self, client: viser.ClientHandle, colouring: str = "backend") -> None:
+    def add_client(self, client: viser.ClientHandle, colouring: str = "texture") -> None:
         handle = client.scene.add_point_cloud(
             "/surface/cloud",
             np.zeros((1, 3), np.float32),

@@ -494,7 +494,7 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 VIEWPORT = {"width": 1280, "height": 800}
-UI_TIMEOUT_MS = 120_000  # software rendering on a shared two-core machine is slow; nothing here is timed
+UI_TIMEOUT_MS = 240_000  # software rendering on a shared two-core machine is slow; nothing here is timed
 
 
 def launch_chromium(playwright: Any) -> Any:

@@ -67,7 +67,8 @@ class StreamCount:
 def _classify(msg: dict[str, Any]) -> str:
     """Which stream a server → client message belongs to."""
     kind = msg.get("type", "")
-    updates = msg.get("updates") if isinstance(msg.get("updates"), dict) else {}
+    raw_updates = msg.get("updates")
+    updates: dict[str, Any] = raw_updates if isinstance(raw_updates, dict) else {}
     if kind in ("SceneNodeUpdateMessage", "SetOrientationMessage", "SetPositionMessage"):
         name = str(msg.get("name", ""))
         if name == "/surface/cloud":
@@ -99,10 +100,13 @@ class WireClient:
         from websockets.sync.client import connect
 
         ws_url = url.replace("http://", "ws://").rstrip("/")
-        self._ws = connect(ws_url, subprotocols=[f"viser-v{viser.__version__}"], max_size=None)
+        from websockets.typing import Subprotocol
+
+        self._ws = connect(ws_url, subprotocols=[Subprotocol(f"viser-v{viser.__version__}")], max_size=None)
         self.counts: dict[str, StreamCount] = collections.defaultdict(StreamCount)
         self.wire_bytes = 0
         self.frames = 0
+        self.scene_nodes: set[str] = set()  # names of the scene nodes the server created for this client
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._receive, daemon=True, name="wire-client")
@@ -157,6 +161,8 @@ class WireClient:
                 self.frames += 1
                 seen: set[str] = set()
                 for msg in payload.get("messages", []):
+                    if "props" in msg and isinstance(msg.get("name"), str):
+                        self.scene_nodes.add(msg["name"])
                     size = len(msgspec.msgpack.encode(msg)) + sum(sizes[i] for i in _binary_indices(msg))
                     stream = _classify(msg)
                     c = self.counts[stream]
@@ -311,7 +317,7 @@ class SyntheticLoad:
                 (30.0, self._bmode),
             )
         ]
-        self._seq = collections.Counter()
+        self._seq: collections.Counter[str] = collections.Counter()
         self._t0 = time.time()
         for t in self._threads:
             t.start()
@@ -453,8 +459,8 @@ def _drive_workflow(bus_endpoint: str) -> list[str]:
     with open_session(bus_endpoint, listen_hub=False) as s:
         bus = Bus(s)
         time.sleep(0.5)
-        for cmd, args in (("enable", {}), ("approach", {})):
-            r = bus.request(Command(name=cmd, args=args, issuer="bench"), timeout_s=5.0)
+        for cmd in ("enable", "approach"):
+            r = bus.request(Command(name=cmd, issuer="bench"), timeout_s=5.0)
             said.append(f"{cmd}: {'accepted' if r.accepted else 'refused: ' + r.reason}")
         end = time.monotonic() + 40.0
         while time.monotonic() < end:
@@ -644,7 +650,7 @@ def encode_cost(frames: int = 60) -> dict[str, float]:
     from app.bmode import FanRoi, render_bmode
     from app.console import ConsoleOptions
 
-    quality = ConsoleOptions.__dataclass_fields__["bmode_quality"].default
+    quality = ConsoleOptions().bmode_quality
     rng = np.random.default_rng(1)
     pixels = rng.integers(30, 220, (480, 640), dtype=np.uint8)
     fan, spacing = np.array([-40.0, 320.0, 0.6, 540.0]), np.array([3e-4, 3e-4])
