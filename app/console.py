@@ -161,8 +161,8 @@ class Console:
             dark_mode=True, control_width="large", show_logo=False, show_share_button=False
         )
         server.gui.set_panel_label("omnitilt · operator console")
-        server.initial_camera.position = (1.15, -0.75, 0.65)
-        server.initial_camera.look_at = (0.45, 0.0, 0.15)
+        server.initial_camera.position = (1.05, -0.7, 0.55)
+        server.initial_camera.look_at = (0.5, 0.0, 0.15)
         self.scene = SceneView(
             server,
             self.calibration,

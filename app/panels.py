@@ -167,7 +167,7 @@ class ClientPanel:
         panel = gui.add_panel()
         with panel.add_tab("Emergency stop", viser.Icon.ALERT_OCTAGON):
             button = gui.add_button("STOP", color="red", icon=viser.Icon.HAND_STOP, hint="also: Esc key")
-        panel.float(x=12, y=12, width=240)
+        panel.float(x=12, y=-12, width=240)  # bottom left of the 3D view: notifications use the top
         command = gui.add_command("Emergency stop", description="stop all motion", hotkey="escape")
 
         @button.on_click

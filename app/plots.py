@@ -19,20 +19,27 @@ _X = uplot.Series(label="t (s)")
 _NO_TIME = {"x": uplot.Scale(time=False, auto=True)}
 
 
-def y_range(ys: tuple[np.ndarray, ...], *, min_span: float) -> tuple[float, float] | None:
-    """A padded y range over the finite values of ``ys`` (None when there is none), at least
-    ``min_span`` tall and rounded outward to a tenth of that, so it changes only when the data does.
+def y_range(
+    ys: tuple[np.ndarray, ...], *, min_span: float, current: tuple[float, float] | None = None
+) -> tuple[float, float] | None:
+    """A y range over the finite values of ``ys`` (None when there is none), at least ``min_span`` tall.
 
     uPlot computes nothing when a series holds a NaN (gaps in our data: no target, no normal), so the
-    console always gives it the range itself.
+    console gives it the range itself. The range changes only when the data leave ``current`` or fill
+    less than a third of it (a new range redraws the whole chart): it is then padded by a quarter of
+    the data's span and rounded outward to a tenth of ``min_span``.
     """
     finite = [y[np.isfinite(y)] for y in ys]
     finite = [f for f in finite if f.size]
     if not finite:
-        return None
+        return current
     lo = min(float(f.min()) for f in finite)
     hi = max(float(f.max()) for f in finite)
-    pad = max(0.1 * (hi - lo), 0.5 * max(0.0, min_span - (hi - lo)))
+    if current is not None:
+        inside = current[0] <= lo and hi <= current[1]
+        if inside and (current[1] - current[0]) <= 3.0 * max(hi - lo, min_span):
+            return current
+    pad = max(0.25 * (hi - lo), 0.5 * max(0.0, min_span - (hi - lo)))
     q = min_span / 10.0
     return math.floor((lo - pad) / q) * q, math.ceil((hi + pad) / q) * q
 
@@ -41,11 +48,11 @@ def set_data(
     plot: viser.GuiUplotHandle, x: np.ndarray, ys: tuple[np.ndarray, ...], *, min_span: float
 ) -> None:
     """Show ``ys`` against ``x`` with the y range set explicitly (see :func:`y_range`)."""
-    rng = y_range(ys, min_span=min_span)
-    if rng is not None:
-        scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=False, range=rng)}
-        if plot.scales != scales:
-            plot.scales = scales
+    y_scale = plot.scales.get("y") if plot.scales else None
+    current = tuple(y_scale["range"]) if y_scale and "range" in y_scale else None
+    rng = y_range(ys, min_span=min_span, current=current)  # type: ignore[arg-type]
+    if rng is not None and rng != current:
+        plot.scales = {"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(auto=False, range=rng)}
     plot.data = (x, *ys)
 
 

@@ -136,7 +136,7 @@ class SceneView:
                 color=(200, 200, 210),
                 dimensions=(float(probe["footprint_x_m"]), 2.0 * float(probe["housing_radius_m"]), length),
                 position=(0.0, 0.0, -length / 2.0 - 0.005),
-                opacity=0.85,
+                opacity=0.35,
             )
         else:
             log.info(
@@ -177,7 +177,7 @@ class SceneView:
             "/surface/cloud",
             np.zeros((1, 3), np.float32),
             np.zeros((1, 3), np.uint8),
-            point_size=0.003,
+            point_size=0.004,
             visible=False,
         )
         with self._lock:

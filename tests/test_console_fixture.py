@@ -511,6 +511,23 @@ def open_console(browser: Any, url: str) -> Any:
     return page
 
 
+def dismiss_notifications(page: Any) -> None:
+    """Close the notifications (the browser's software-WebGL warning) before a screenshot."""
+    close = page.locator(".mantine-Notification-closeButton")
+    for _ in range(10):
+        if close.count() == 0:
+            return
+        close.first.click()
+        time.sleep(0.3)
+
+
+def scroll_to_top(page: Any) -> None:
+    """Scroll every scrolled panel back to its top (for a screenshot that starts with the status)."""
+    page.evaluate(
+        "() => document.querySelectorAll('*').forEach(e => { if (e.scrollTop > 0) e.scrollTop = 0; })"
+    )
+
+
 def field(page: Any, label: str) -> Any:
     """The input of the viser GUI row labelled ``label``."""
     import re

@@ -326,6 +326,11 @@ def test_plot_range_ignores_gaps() -> None:
     assert y_range((np.full(5, np.nan),), min_span=1.0) is None
     lo, hi = y_range((np.array([1.0, 2.0, np.nan]), np.full(3, np.nan)), min_span=5.0)
     assert lo <= 1.0 - 1.5 and hi >= 2.0 + 1.5 and hi - lo >= 5.0
+    assert y_range((np.array([1.2, 2.1]),), min_span=5.0, current=(lo, hi)) == (lo, hi), (
+        "a range that fits stays"
+    )
+    moved = y_range((np.array([1.0, 9.0]),), min_span=5.0, current=(lo, hi))
+    assert moved is not None and moved[1] >= 9.0
 
 
 def test_the_robot_stream_is_decoded_when_shown_and_bad_payloads_are_counted(bus_endpoint: str) -> None:
