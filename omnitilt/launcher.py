@@ -87,7 +87,8 @@ class Launcher:
         self.out = out or sys.stdout
         self.echo = echo
         self._stop = threading.Event()
-        self._lock = threading.Lock()
+        self._signal = ""
+        self._lock = threading.RLock()
         self.failure: str | None = None
 
     # ---------------------------------------------------------------------------------------------
@@ -132,10 +133,10 @@ class Launcher:
             child.readers.append(t)
 
     def _on_signal(self, signum: int, _frame: object) -> None:
-        if self._stop.is_set():
-            return
-        self._say(f"launcher: {signal.Signals(signum).name} received, stopping all children")
-        self._stop.set()
+        # runs between two bytecodes of the main thread, possibly inside _say: take no lock here
+        if not self._stop.is_set():
+            self._signal = signal.Signals(signum).name
+            self._stop.set()
 
     def stop(self) -> None:
         """Ask :meth:`run` to shut everything down (what Ctrl-C does)."""
@@ -195,6 +196,8 @@ class Launcher:
                         break
                     self._stop.wait(0.1)
         finally:
+            if self._signal:
+                self._say(f"launcher: {self._signal} received, stopping all children")
             self.shutdown()
             for s, h in old.items():
                 signal.signal(s, h)
