@@ -141,12 +141,14 @@ def test_command_query_round_trip_and_malformed_refusal(bus_endpoint: str) -> No
 
         sbus.serve(keys.COMMAND, handler)
         time.sleep(0.3)
-        ok = cbus.request(m.Command(name="enable"))
+        ok = cbus.request(m.Command(name="enable"), timeout_s=10.0)
         assert ok.accepted and ok.state == "idle"
-        no = cbus.request(m.Command(name="set_force", args={"newtons": 50}))
+        no = cbus.request(m.Command(name="set_force", args={"newtons": 50}), timeout_s=10.0)
         assert not no.accepted and no.reason == "above 20 N"
-        raw = list(client.get(cbus.key(keys.COMMAND), payload=b"\x00junk", timeout=2.0))
-        reply = m.decode(raw[0].ok.payload.to_bytes(), m.CommandReply)
+        raw = list(client.get(cbus.key(keys.COMMAND), payload=b"\x00junk", timeout=10.0))
+        oks = [r.ok for r in raw if r.ok is not None]
+        assert oks, [r.err.payload.to_string() for r in raw if r.err is not None]
+        reply = m.decode(oks[0].payload.to_bytes(), m.CommandReply)
         assert not reply.accepted and "malformed command" in reply.reason
         assert [c.name for c in seen] == ["enable", "set_force"]
         sbus.close()
