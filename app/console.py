@@ -176,13 +176,16 @@ class Console:
         main.set_width(410)
         self.status_view = server.gui.add_html(status_html(self.live.snapshot()), order=0.0)
         imaging = server.gui.add_panel()
-        with imaging.add_tab("Ultrasound", viser.Icon.WAVE_SINE):
+        tab = imaging.add_tab("Ultrasound", viser.Icon.WAVE_SINE)
+        with tab:
             blank = np.zeros((360, self.options.bmode_width_px, 3), np.uint8)
             self.bmode_view = server.gui.add_image(
-                blank, format="jpeg", jpeg_quality=self.options.bmode_quality
+                blank, format="jpeg", jpeg_quality=self.options.bmode_quality, order=0.0
             )
-            self.bmode_note = server.gui.add_html("")
-            self.plots = PlotsView(server.gui)
+            self.bmode_note = server.gui.add_html("", order=1.0)
+        self.plots = PlotsView(
+            server.gui, tab, order=2.0
+        )  # enters the tab itself, also when replacing a chart
         imaging.dock_left()
         imaging.set_width(450)
         self.access.on_change(self._on_access_change)

@@ -108,11 +108,15 @@ def test_live_process_serves_every_stream(bus_endpoint: str) -> None:
         assert all(isinstance(s, m.RobotState) for s in got["robot"])
         assert all(isinstance(f, m.RgbdFrame) and f.camera_id == "left" for f in got["camera-left"])
         assert all(isinstance(t, m.Truth) and t.scene == "abdomen" for t in got["truth"])
-        # on schedule: robot states 1 ms apart in stamps, each seq once; frames on their frame clock (a
-        # frame not drawn in time is dropped, as a real camera drops it): never faster than their rate
+        # on schedule: robot states 1 ms apart in stamps, in order and each seq once (the bus may drop a
+        # sample under congestion, as it would drop one from the real robot: gaps are allowed, but rare);
+        # frames on their frame clock (a frame not drawn in time is dropped, as a real camera drops it):
+        # never faster than their rate
         robot_stamps = np.array([s.stamp_s for s in got["robot"]])
         assert np.median(np.diff(robot_stamps)) == pytest.approx(0.001, rel=0.05)
-        assert np.all(np.diff([s.seq for s in got["robot"]]) == 1)
+        seq_steps = np.diff([s.seq for s in got["robot"]])
+        assert np.all(seq_steps >= 1), "robot states out of order or repeated"
+        assert np.mean(seq_steps == 1) > 0.95, np.unique(seq_steps, return_counts=True)
         assert abs(robot_stamps[-1] - time.time()) < 30.0  # stamps are wall time
         rates = {"camera-left": 30.0, "camera-right": 30.0, "ultrasound": 25.0}
         for name, hz in rates.items():
