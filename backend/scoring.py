@@ -169,7 +169,7 @@ def score_s4c(img: np.ndarray, roi: np.ndarray, alpha: float = 0.5) -> ScoreResu
         gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
         magnitude = cv2.magnitude(gx, gy)
-        s_boundary = min(1.0, float(magnitude[boundary].mean()) / SOBEL_FULL_STEP)
+        s_boundary = min(1.0, float(magnitude[boundary].mean(dtype=np.float64)) / SOBEL_FULL_STEP)
     else:
         s_boundary = 0.0
     contrast = otsu / 255.0

@@ -14,7 +14,7 @@ import math
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -246,3 +246,22 @@ def verdict(checks: dict[str, bool]) -> int:
 def fail(exc: Exception) -> int:
     print(f"experiment failed: {exc}", file=sys.stderr)
     return 2
+
+
+def finish(
+    args: argparse.Namespace,
+    run: Callable[[argparse.Namespace], dict[str, Any]],
+    report: Callable[[dict[str, Any]], int],
+    plot: Callable[[dict[str, Any], str], Any],
+) -> int:
+    """Run an experiment, print its report, write its plots and its JSON (the keys not starting with
+    ``_``); the verdict's exit code (0 all targets met, 1 some missed, 2 the experiment failed)."""
+    try:
+        res = run(args)
+    except ExperimentError as exc:
+        return fail(exc)
+    code = report(res)
+    if args.plots:
+        plot(res, args.plots)
+    write_json(args.json, {k: v for k, v in res.items() if not k.startswith("_")})
+    return code

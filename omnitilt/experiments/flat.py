@@ -256,13 +256,4 @@ def main(argv: list[str]) -> int:
     p.add_argument(
         "--force", type=float, default=None, help="contact force setpoint (N); default the backend's"
     )
-    args = p.parse_args(argv)
-    try:
-        res = run(args)
-    except c.ExperimentError as exc:
-        return c.fail(exc)
-    code = report(res)
-    if args.plots:
-        plot(res, args.plots)
-    c.write_json(args.json, {k: v for k, v in res.items() if not k.startswith("_")})
-    return code
+    return c.finish(p.parse_args(argv), run, report, plot)

@@ -279,13 +279,4 @@ def main(argv: list[str]) -> int:
     p.add_argument("--track-s", type=float, default=5.0, help="tracking after recovery (s)")
     p.add_argument("--final-s", type=float, default=2.0, help="window at the end for the recovered tilt (s)")
     p.add_argument("--sweep-timeout-s", type=float, default=120.0, help="give up on the sweep after (s)")
-    args = p.parse_args(argv)
-    try:
-        res = run(args)
-    except c.ExperimentError as exc:
-        return c.fail(exc)
-    code = report(res)
-    if args.plots:
-        plot(res, args.plots)
-    c.write_json(args.json, {k: v for k, v in res.items() if not k.startswith("_")})
-    return code
+    return c.finish(p.parse_args(argv), run, report, plot)

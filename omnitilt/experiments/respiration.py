@@ -280,13 +280,4 @@ def main(argv: list[str]) -> int:
         default=3.0,
         help="the initial transition excluded from the statistics, at least until tracking starts (s)",
     )
-    args = p.parse_args(argv)
-    try:
-        res = run(args)
-    except c.ExperimentError as exc:
-        return c.fail(exc)
-    code = report(res)
-    if args.plots:
-        plot(res, args.plots)
-    c.write_json(args.json, {k: v for k, v in res.items() if not k.startswith("_")})
-    return code
+    return c.finish(p.parse_args(argv), run, report, plot)
