@@ -250,10 +250,31 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
         twin += ["--set", kv]
     children = [
         ChildSpec("twin", twin),
-        ChildSpec("backend", [*py, "backend", *common, *(["--config", args.config] if args.config else [])]),
+        ChildSpec(
+            "backend",
+            [
+                *py,
+                "backend",
+                *common,
+                "--record-dir",
+                args.runs_dir,
+                *(["--config", args.config] if args.config else []),
+            ],
+        ),
     ]
     if not args.no_console:
-        console = [*py, "console", *common, "--host", args.host, "--port", str(args.port)]
+        audit = os.path.join(args.runs_dir, "console-audit.jsonl")
+        console = [
+            *py,
+            "console",
+            *common,
+            "--host",
+            args.host,
+            "--port",
+            str(args.port),
+            "--audit-log",
+            audit,
+        ]
         if args.operator_token:
             console += ["--operator-token", args.operator_token]
         children.append(ChildSpec("console", console, ready=r"console: http"))
@@ -279,6 +300,11 @@ def main(argv: list[str]) -> int:
         "--operator-token", default=None, help="console operator token (generated if omitted)"
     )
     parser.add_argument("--no-console", action="store_true", help="run twin and backend only")
+    parser.add_argument(
+        "--runs-dir",
+        default="runs",
+        help="where recordings (record_start) and the console's audit log (console-audit.jsonl) are written",
+    )
     args = parser.parse_args(argv)
     launcher = Launcher(sim_children(args))
     code = launcher.run()

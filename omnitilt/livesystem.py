@@ -7,6 +7,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from typing import Any
@@ -24,7 +25,8 @@ def free_port() -> int:
 class LiveSystem:
     """``omnitilt sim`` on a fresh bus endpoint and console port.
 
-    extra: more ``omnitilt sim`` arguments (``--scenario``, ``--no-console``, ...).
+    extra: more ``omnitilt sim`` arguments (``--scenario``, ``--no-console``, ...). Recordings and the
+    console's audit log go to a temporary directory (``runs_dir``), removed on exit.
     """
 
     def __init__(self, extra: list[str] | None = None, *, ready_timeout_s: float = 120.0) -> None:
@@ -35,6 +37,8 @@ class LiveSystem:
         self.log: list[str] = []
         self.proc: subprocess.Popen[str] | None = None
         self.url = ""
+        self._runs = tempfile.TemporaryDirectory(prefix="omnitilt-runs-")
+        self.runs_dir = self._runs.name
 
     def __enter__(self) -> LiveSystem:
         argv = [
@@ -46,6 +50,8 @@ class LiveSystem:
             self.bus_endpoint,
             "--port",
             str(self.port),
+            "--runs-dir",
+            self.runs_dir,
         ]
         self.proc = subprocess.Popen(
             [*argv, *self.extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
@@ -79,11 +85,11 @@ class LiveSystem:
         return dict(reply.data)
 
     def __exit__(self, *exc: object) -> None:
-        if self.proc is None or self.proc.poll() is not None:
-            return
-        self.proc.send_signal(signal.SIGINT)
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._runs.cleanup()

@@ -1,6 +1,8 @@
 """The whole system on the twin, as a user starts it: ``omnitilt sim`` brings up the twin, the backend
 and the console; ``omnitilt status --json`` sees every stream flowing and every driver alive; the
-console answers over HTTP; Ctrl-C stops everything and leaves no process behind."""
+console answers over HTTP; ``omnitilt command record_start`` / ``record_stop`` leave a recording in the
+runs directory that decodes message by message, beside the console's audit log; Ctrl-C stops everything
+and leaves no process behind."""
 
 from __future__ import annotations
 
@@ -29,6 +31,28 @@ def _status(bus: str) -> dict:
     )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout)
+
+
+def _command(bus: str, *words: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "omnitilt.cli", "command", *words, "--bus", bus],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def _recorded_types(path) -> dict[str, int]:
+    from mcap.reader import make_reader
+
+    from bus.messages import decode
+
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        for _schema, _channel, message in make_reader(f).iter_messages():
+            name = type(decode(message.data)).__name__
+            counts[name] = counts.get(name, 0) + 1
+    return counts
 
 
 def test_omnitilt_sim_runs_streams_and_stops_cleanly(tmp_path) -> None:
@@ -88,6 +112,17 @@ def test_omnitilt_sim_runs_streams_and_stops_cleanly(tmp_path) -> None:
         assert report["status"]["state"] == "idle"
         assert report["status"]["loop"]["rate_hz"] > 0
         assert report["status"]["safety"] == [] or all("text" in r for r in report["status"]["safety"])
+
+        started = _command(bus, "record_start", "name=smoke")
+        assert started.returncode == 0, started.stdout + started.stderr
+        time.sleep(2.0)
+        stopped = _command(bus, "record_stop")
+        assert stopped.returncode == 0, stopped.stdout + stopped.stderr
+        recordings = list((tmp_path / "runs").glob("*.mcap"))
+        assert len(recordings) == 1, recordings
+        counts = _recorded_types(recordings[0])
+        assert counts.get("RobotState", 0) > 100 and counts.get("BmodeFrame", 0) > 5, counts
+        assert (tmp_path / "runs" / "console-audit.jsonl").exists()
 
         proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0
