@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from omnitilt.experiments import flat, phantom, respiration
+from omnitilt.experiments import flat, phantom, respiration, surface_models
 
 
 def run(module, tmp_path, *argv: str) -> tuple[int, dict]:
@@ -69,3 +69,23 @@ def test_respiration_short(tmp_path):
     assert res["contact_held"] and res["safety_trips"] == []
     assert res["normal_spread_deg"]["peak_to_peak"] > 0.5
     assert code in (0, 1)
+
+
+def test_surface_models_on_twin_frames(tmp_path, capsys):
+    code, res = run(surface_models, tmp_path, "--frames", "3")
+    assert code in (0, 1)
+    table = capsys.readouterr().out
+    assert list(res["sequences"]) == list(surface_models.SEQUENCES)
+    for label, seq in res["sequences"].items():
+        assert seq["in_contact_fraction"] == 1.0 and seq["tip_motion_mm"] < 0.01  # the probe held still
+        assert list(seq["models"]) == list(surface_models.ROWS)
+        for name, model in seq["models"].items():
+            assert model["frames"] == 3, (label, name, model["refusals"])
+            assert 0.0 <= model["error_deg_median"] < 10.0  # finite, and a normal of the right side
+            assert 0.0 <= model["normal_change_deg_median"] < 10.0
+            assert any(line.split()[:1] == [label] and name in line for line in table.splitlines())
+    forearm = res["sequences"]["forearm"]["models"]
+    assert forearm["quadric"]["patch_rmse_mm_median"] < forearm["plane"]["patch_rmse_mm_median"]
+    assert res["sequences"]["forearm"]["rmse_reduction_pct"] > 50.0  # a cylinder is far from a plane
+    assert res["sequences"]["abdomen"]["breathing"] and not res["sequences"]["abdomen-still"]["breathing"]
+    assert [p.name for p in (tmp_path / "plots").iterdir()] == ["surface_models_fig4.png"]

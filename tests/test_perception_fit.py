@@ -350,3 +350,16 @@ def test_a_curved_limb_seen_from_one_side_is_refused_not_extrapolated() -> None:
     one_side = P[((P - scene.tip_b) @ scene.T_b_p[:3, 1]) < 0]
     fit = fit_surface(one_side, scene.tip_b, "quadric", -scene.T_b_p[:3, 2])
     assert angle_deg(fit.normal, scene.true_normal_b) < 0.5
+
+
+def test_checked_options_are_reused_but_never_confused() -> None:
+    from backend.perception.fitting import fit_options
+
+    assert fit_options() is fit_options()
+    assert fit_options(kernel=True, max_iter=3) is fit_options(max_iter=3, kernel=True)
+    with pytest.raises(InvalidInput, match="kernel"):
+        fit_options(kernel=1)  # equal to True and hashed alike, still not a bool
+    with pytest.raises(InvalidInput, match="max_iter"):
+        fit_options(max_iter=3.0)
+    with pytest.raises(InvalidInput, match="patch_radius_m"):
+        fit_options(patch_radius_m=[0.03])

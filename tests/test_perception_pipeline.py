@@ -108,6 +108,37 @@ def test_other_models_run_through_the_pipeline(scenes: dict) -> None:
         assert res.error is None and res.fit.model == model
 
 
+def test_camera_offsets_absorb_an_unknown_calibration_error_between_the_cameras() -> None:
+    surface, where = syn.named_surface("flat")
+    T_b_p = syn.probe_on_surface(surface, tilt_rad=math.radians(-20.0), **where)
+    nominal = load_calibration()
+    shift = np.eye(4)
+    shift[:3, 3] = [0.0, 0.0, 8e-4]  # the right camera sits 0.8 mm farther back along its axis than believed
+    true = dataclasses.replace(nominal, T_cl_cr=nominal.T_cl_cr @ shift)
+    scene = syn.Scene(surface, T_b_p, calibration=true)
+    rng = np.random.default_rng(11)
+    frames = {cid: syn.sensor_frame(syn.render_view(scene, cid, W, H), rng) for cid in ("left", "right")}
+    errors = {}
+    for offsets in (True, False):
+        res = Perception(dataclasses.replace(CFG, camera_offsets=offsets), nominal).process(frames, T_b_p)
+        assert res.error is None, res.error
+        errors[offsets] = angle_deg(res.fit.normal, scene.true_normal_b)
+        assert set(res.fit.group_offsets_m) == ({0, 1} if offsets else set())
+    assert errors[False] > 0.5  # one sheet through both clouds tilts
+    assert errors[True] < 0.15
+
+
+def test_camera_offsets_switch_is_a_backend_setting() -> None:
+    from backend.config import ConfigError, load_config
+
+    assert PerceptionConfig().camera_offsets is True
+    assert load_config(sets=["perception.camera_offsets=false"]).perception.camera_offsets is False
+    with pytest.raises(ConfigError):
+        load_config(sets=["perception.camera_offsets=2"])
+    with pytest.raises(InvalidInput, match="camera_offsets"):
+        PerceptionConfig(camera_offsets=1)  # type: ignore[arg-type]
+
+
 def test_config_is_checked() -> None:
     with pytest.raises(InvalidInput, match="quadric"):
         PerceptionConfig(model="spline")

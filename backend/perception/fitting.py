@@ -4,7 +4,7 @@ The paper fits ``z = f(x, y)`` (eq. 3) to the fused cloud in the robot base fram
 (eq. 4) and takes the normal from the gradient at the tip (eq. 5). Here the same quadric is fitted in a
 *local* frame ``{l}`` whose z axis is the patch's own normal, so the result does not depend on how the
 body is oriented in ``{b}`` (rotating the cloud, the tip and ``view_dir`` rotates the normal the same
-way), with three further changes:
+way), with four further changes:
 
 1. Patch: the points whose distance from the tip *in the tangent plane* is at most ``patch_radius_m``
    and whose height over the tangent plane is at most ``slab_m``; each is weighted by the smooth kernel
@@ -18,6 +18,11 @@ way), with three further changes:
    collinear or clustered points, an ill-conditioned solve, a surface seen edge-on, too large an rmse or
    too small an inlier fraction, and a strongly curved surface seen from one side only, whose normal at
    the tip would be an extrapolation (``max_tip_outside``, ``max_extrapolated_turn_rad``).
+4. Per-source offsets (optional ``groups``, e.g. the camera each point came from): one shared surface
+   plus one constant height offset per group. Two cameras whose calibrations disagree by a fraction of
+   a millimetre see two parallel sheets; each camera sees mostly its own side of the patch, so a single
+   surface through both would tilt by about offset / baseline (0.5 mm over 3 cm ≈ 1°). With an offset
+   per group the sheets' separation no longer has to be explained by a slope.
 
 Algorithm for ``"quadric"`` and ``"plane"``:
 
@@ -26,12 +31,24 @@ Algorithm for ``"quadric"`` and ``"plane"``:
 - first frame: principal axes of the points within ``sqrt(patch_radius_m² + slab_m²)`` of the tip; z
   is the least-variance axis, turned to the ``view_dir`` side (out of the body);
 - select and weight the patch in that frame, then solve the 6×6 (quadric) or 3×3 (plane) weighted
-  normal equations (Cholesky) on coordinates scaled by ``patch_radius_m``: ``1 + max_iter`` solves,
-  each reweighted from the previous residuals;
+  normal equations on coordinates scaled by ``patch_radius_m`` (with ``groups``: one more unknown, an
+  indicator column, per group that has its own offset): ``1 + max_iter`` solves, each reweighted from
+  the previous residuals;
 - when the fitted normal is more than ``refine_angle_rad`` from that frame's z, select the patch again
   in the frame whose z is the fitted normal (so the tangent radius is measured in the tangent plane)
   and solve twice more, starting from the robust weights already found;
 - normal at the tip from eq. 5 in ``{l}``: ``(−a1, −a2, 1)`` normalised, rotated to ``{b}``.
+
+Groups: the group with the most patch points is the reference; every other group gets its own
+offset when it has at least ``max(min_points / 2, 5 % of the patch points)`` patch points (enough that
+its offset is measured, not guessed); a smaller group is fitted as part of the reference group, so a
+handful of stray points of one camera can never make the solve singular. The reported surface
+(``coeffs``, ``tip_on_surface_b``) is the inlier-weighted mean sheet: its height is the final-weight
+average of the groups' sheets, so with a symmetric calibration error it lies between the cameras.
+Offsets are told from shape only where the model describes the patch: a quadric whose curvature
+implies a misfit above ``max_offset_misfit_m`` after the first pass is fitted again as one sheet
+(a limb a few centimetres across, where each camera sees its own flank). The "plane" model has no
+curvature to check; its offsets assume the patch is flat.
 
 ``"nearest"`` is the paper's naive baseline: the plane through the ``k_nearest`` input points nearest
 the tip (their least-variance principal axis), turned to the ``view_dir`` side.
@@ -50,6 +67,9 @@ from backend.perception.errors import DegenerateGeometry, InvalidInput, NonFinit
 MODELS: tuple[str, ...] = ("quadric", "plane", "nearest")
 
 _MAD_TO_SIGMA = 1.4826  # median absolute deviation of a standard normal is 1/1.4826
+MAX_GROUP = 255  # largest accepted group label (groups are small source indices, e.g. cameras)
+OWN_OFFSET_FRACTION = 0.05  # a group needs this fraction of the patch points (and min_points / 2) ...
+# ... for an offset of its own
 
 
 @dataclass(frozen=True)
@@ -84,6 +104,12 @@ class FitOptions:
         fitted surface turns by more than max_extrapolated_turn_rad between that centroid and the tip.
     max_abs_m: largest accepted absolute coordinate of the tip and of the points the fit reads (metres
         near a robot; beyond it float64 geometry loses the precision the fit needs).
+    max_offset_misfit_m: a "quadric" fit with groups keeps its per-group offsets only while the
+        quadric's own misfit over the patch, ``κ³ R⁴ / 8`` for its largest principal curvature κ (the
+        quartic term of a circle of radius 1/κ at the patch edge R), is at most this. On a more curved
+        surface (a limb, each camera seeing its own flank) that misfit differs between the cameras'
+        sides, an offset cannot be told from the shape and would tilt the normal by degrees, so the
+        fit uses one sheet (0.1 mm: radii of curvature below about 12 cm at R = 3.5 cm).
     """
 
     patch_radius_m: float = 0.035
@@ -105,6 +131,7 @@ class FitOptions:
     max_tip_outside: float = 2.5
     max_extrapolated_turn_rad: float = 0.3
     max_abs_m: float = 1e3
+    max_offset_misfit_m: float = 1e-4
 
     def __post_init__(self) -> None:
         positive = (
@@ -117,6 +144,7 @@ class FitOptions:
             "max_abs_m",
             "max_tip_outside",
             "max_extrapolated_turn_rad",
+            "max_offset_misfit_m",
         )
         for name in positive:
             v = getattr(self, name)
@@ -145,13 +173,35 @@ class FitOptions:
                 raise InvalidInput(f"fit option {name} must be true or false, got {getattr(self, name)!r}")
 
 
+_OPTION_NAMES = tuple(f.name for f in dataclasses.fields(FitOptions))
+_DEFAULT_OPTIONS = FitOptions()
+_CHECKED: dict[tuple, FitOptions] = {}  # already checked option sets (value types in the key: 1 is not True)
+_CHECKED_MAX = 64
+
+
 def fit_options(**options: object) -> FitOptions:
-    """:class:`FitOptions` from keyword options; an unknown name is refused with the valid names."""
-    names = [f.name for f in dataclasses.fields(FitOptions)]
-    unknown = sorted(set(options) - set(names))
+    """:class:`FitOptions` from keyword options; an unknown name is refused with the valid names.
+
+    The defaults and recently used option sets are checked once and then reused (FitOptions is frozen).
+    """
+    if not options:
+        return _DEFAULT_OPTIONS
+    try:
+        key = tuple(sorted((k, type(v), v) for k, v in options.items()))
+        hit = _CHECKED.get(key)
+    except TypeError:  # an unhashable value: check it every time (FitOptions refuses it)
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    unknown = sorted(set(options) - set(_OPTION_NAMES))
     if unknown:
-        raise InvalidInput(f"unknown fit option(s) {unknown}; valid options: {names}")
-    return FitOptions(**options)  # type: ignore[arg-type]
+        raise InvalidInput(f"unknown fit option(s) {unknown}; valid options: {list(_OPTION_NAMES)}")
+    opts = FitOptions(**options)  # type: ignore[arg-type]
+    if key is not None:
+        if len(_CHECKED) >= _CHECKED_MAX:
+            _CHECKED.clear()
+        _CHECKED[key] = opts
+    return opts
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,7 +210,8 @@ class SurfaceFit:
 
     normal: (3,) unit surface normal at the tip in {b}, pointing out of the body (toward view_dir).
     coeffs: (6,) [a0..a5] of ``z_l = a0 + a1 x_l + a2 y_l + a3 x_l² + a4 x_l y_l + a5 y_l²`` (metres) in
-        the local frame (a3..a5 are 0 for "plane" and "nearest").
+        the local frame (a3..a5 are 0 for "plane" and "nearest"). With groups this is the inlier-weighted
+        mean sheet; group g's own sheet is this plus ``group_offsets_m[g]`` along z_l.
     T_b_l: (4, 4) the local frame in {b}: origin at the tip, z along the fit's reference normal.
     rmse_m: root mean square residual height of the inliers (m).
     n_inliers: patch points the robust fit kept (all patch points when not robust; k for "nearest").
@@ -168,9 +219,14 @@ class SurfaceFit:
     condition: 2-norm condition number of the final scaled normal-equation matrix ("nearest": ratio of
         the largest to the middle covariance eigenvalue).
     model: "quadric", "plane" or "nearest".
-    tip_on_surface_b: (3,) the surface point under the tip, ``T_b_l · (0, 0, a0)``, in {b}.
+    tip_on_surface_b: (3,) the surface point under the tip, ``T_b_l · (0, 0, a0)``, in {b} (with groups:
+        on the mean sheet).
     patch_radius_m: the tangent-plane radius of the patch (m; the neighbours' radius for "nearest").
     iterations: weighted solves in the final pass (0 for "nearest").
+    group_offsets_m: group label → height (m, along z_l) of that group's sheet above the reported
+        surface, for every label among the patch points; their mean weighted by the final fit weights
+        is 0. A group too small for its own offset has the reference (largest) group's value. Empty
+        without groups, and when a quadric is too curved for offsets (``max_offset_misfit_m``).
     """
 
     normal: np.ndarray
@@ -184,14 +240,33 @@ class SurfaceFit:
     tip_on_surface_b: np.ndarray
     patch_radius_m: float
     iterations: int = 0
+    group_offsets_m: dict[int, float] = dataclasses.field(default_factory=dict)
 
-    def residuals(self, points_b: np.ndarray) -> np.ndarray:
-        """(N,) height of each point of ``points_b`` (N, 3) in {b} above the fitted surface, along z_l (m)."""
+    def residuals(self, points_b: np.ndarray, groups: np.ndarray | None = None) -> np.ndarray:
+        """(N,) height of each point of ``points_b`` (N, 3) in {b} above the fitted surface, along z_l (m).
+
+        groups: (N,) labels of the points; each point's height is then measured from its own group's
+            sheet (the surface plus ``group_offsets_m`` of its label). A label the fit did not see is
+            refused (:class:`InvalidInput`).
+        """
         P = np.asarray(points_b, dtype=np.float64).reshape(-1, 3)
         L = (P - self.T_b_l[:3, 3]) @ self.T_b_l[:3, :3]
         x, y, z = L[:, 0], L[:, 1], L[:, 2]
         a = self.coeffs
-        return z - (a[0] + a[1] * x + a[2] * y + a[3] * x * x + a[4] * x * y + a[5] * y * y)
+        r = z - (a[0] + a[1] * x + a[2] * y + a[3] * x * x + a[4] * x * y + a[5] * y * y)
+        if groups is not None:
+            g = _as_groups(groups, len(P))
+            unseen = sorted(set(np.unique(g).tolist()) - set(self.group_offsets_m))
+            if unseen:
+                raise InvalidInput(
+                    f"group labels {unseen} were not among the fit's patch points {sorted(self.group_offsets_m)}"
+                )
+            table = np.zeros(int(g.max()) + 1 if len(g) else 1)
+            for label, offset in self.group_offsets_m.items():
+                if label < len(table):
+                    table[label] = offset
+            r -= table[g]
+        return r
 
 
 # --------------------------------------------------------------------------------------------------
@@ -261,6 +336,27 @@ def _as_direction(view_dir: object) -> np.ndarray:
     return v / n
 
 
+def _as_groups(groups: object, n: int) -> np.ndarray:
+    """``groups`` as an (n,) integer array of labels in [0, MAX_GROUP], or :class:`InvalidInput`."""
+    try:
+        g = np.asarray(groups)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"groups must be an (N,) array of integer labels ({exc})") from None
+    if g.shape != (n,):
+        raise InvalidInput(f"groups must have shape ({n},), one label per point, got {g.shape}")
+    if g.dtype.kind not in "iu":
+        if g.dtype.kind == "f" and n and not np.isfinite(g).all():
+            raise InvalidInput(f"groups contains NaN or infinity; labels must be integers 0..{MAX_GROUP}")
+        raise InvalidInput(f"groups must be integer labels 0..{MAX_GROUP}, got dtype {g.dtype}")
+    if n:
+        lo, hi = int(g.min()), int(g.max())
+        if lo < 0 or hi > MAX_GROUP:
+            raise InvalidInput(
+                f"group labels must lie in 0..{MAX_GROUP} (small source indices), got {lo}..{hi}"
+            )
+    return g
+
+
 # --------------------------------------------------------------------------------------------------
 # the fits
 
@@ -270,6 +366,7 @@ def fit_surface(
     tip_b: np.ndarray,
     model: str = "quadric",
     view_dir: np.ndarray | None = None,
+    groups: np.ndarray | None = None,
     **options: object,
 ) -> SurfaceFit:
     """Fit the local surface at the probe tip and return its outward normal.
@@ -282,13 +379,17 @@ def fit_surface(
             "nearest" (plane through the tip's k nearest points, the paper's naive baseline).
         view_dir: (3,) a direction out of the body (toward the cameras: −probe z); it sets the normal's
             sign. None means +z of {b} (a patient lying under the robot).
+        groups: (N,) integer labels in 0..MAX_GROUP of the points' sources (e.g. 0 left camera, 1 right
+            camera), thinned with the points; "quadric" and "plane" then fit one shared surface plus a
+            constant height offset per group (see the module docstring). None: one sheet.
         **options: any field of :class:`FitOptions` (patch_radius_m, slab_m, robust, max_iter, tukey_c,
             min_scale_m, kernel, refine_angle_rad, max_points, min_points, k_nearest, min_spread_m,
             max_condition, max_rmse_m, min_inlier_fraction, max_view_angle_rad, max_tip_outside,
-            max_extrapolated_turn_rad, max_abs_m).
+            max_extrapolated_turn_rad, max_abs_m, max_offset_misfit_m).
 
     Raises:
-        InvalidInput: wrong shapes, unknown model or option. NonFiniteInput: NaN/inf or coordinates
+        InvalidInput: wrong shapes, unknown model or option, groups of the wrong length, not integers,
+        negative or above MAX_GROUP, or groups with "nearest". NonFiniteInput: NaN/inf or coordinates
         beyond ``max_abs_m`` in the tip or among the points the fit reads (all points when N <=
         max_points and for "nearest"; otherwise the budget subset, the only points that can affect the
         result). TooFewPoints: fewer than ``min_points`` in the patch or inliers.
@@ -296,11 +397,16 @@ def fit_surface(
         ``max_rmse_m``, too small an inlier fraction, or a curved surface whose normal would be
         extrapolated to a tip outside the data (``max_tip_outside``, ``max_extrapolated_turn_rad``).
     """
-    return fit_with_options(points_b, tip_b, model, view_dir, fit_options(**options))
+    return fit_with_options(points_b, tip_b, model, view_dir, fit_options(**options), groups)
 
 
 def fit_with_options(
-    points_b: np.ndarray, tip_b: np.ndarray, model: str, view_dir: np.ndarray | None, opts: FitOptions
+    points_b: np.ndarray,
+    tip_b: np.ndarray,
+    model: str,
+    view_dir: np.ndarray | None,
+    opts: FitOptions,
+    groups: np.ndarray | None = None,
 ) -> SurfaceFit:
     """:func:`fit_surface` with an already checked :class:`FitOptions` (what the per-frame pipeline calls)."""
     if model not in MODELS:
@@ -308,9 +414,12 @@ def fit_with_options(
     P = _as_points(points_b)
     tip = _as_vector("tip_b", tip_b, opts.max_abs_m)
     view = _as_direction(view_dir)
+    g = None if groups is None else _as_groups(groups, len(P))
     if model == "nearest":
+        if g is not None:
+            raise InvalidInput('groups apply to the "quadric" and "plane" fits; "nearest" fits one plane')
         return _fit_nearest(P, tip, view, opts)
-    return _fit_height_field(P, tip, view, model == "quadric", opts)
+    return _fit_height_field(P, tip, view, model == "quadric", opts, g)
 
 
 def _fit_nearest(P: np.ndarray, tip: np.ndarray, view: np.ndarray, o: FitOptions) -> SurfaceFit:
@@ -363,7 +472,7 @@ def _check_view(cos_view: float, o: FitOptions, what: str) -> None:
 
 
 def _fit_height_field(
-    P: np.ndarray, tip: np.ndarray, view: np.ndarray, quadric: bool, o: FitOptions
+    P: np.ndarray, tip: np.ndarray, view: np.ndarray, quadric: bool, o: FitOptions, groups: np.ndarray | None
 ) -> SurfaceFit:
     n_in = len(P)
     if n_in < o.min_points:
@@ -372,9 +481,14 @@ def _fit_height_field(
     D = np.array(P.T[:, ::step], dtype=np.float64)  # (3, n) copy, then relative to the tip
     _check_read(D, o.max_abs_m, n_in)
     D -= tip[:, None]
+    g = None if groups is None else groups[::step]
     R_bl = _first_frame(D, view, o)
-    patch = _Patch(D, R_bl, quadric, o)
+    patch = _Patch(D, R_bl, quadric, o, g)
     tukey = patch.irls(patch.plane_weights() if o.robust else None, 1 + o.max_iter if o.robust else 1)
+    if quadric and len(patch.own) and patch.kappa() ** 3 * o.patch_radius_m**4 / 8 > o.max_offset_misfit_m:
+        g = None  # too curved for offsets to be told from the shape: one sheet
+        patch = _Patch(D, R_bl, quadric, o, g)
+        tukey = patch.irls(patch.plane_weights() if o.robust else None, 1 + o.max_iter if o.robust else 1)
     n = patch.normal_b()
     if o.refine_angle_rad < math.pi and float(n @ R_bl[:, 2]) < math.cos(o.refine_angle_rad):
         x = R_bl[:, 0] - (R_bl[:, 0] @ n) * n
@@ -382,7 +496,7 @@ def _fit_height_field(
         carried = np.zeros(D.shape[1])
         if tukey is not None:
             carried[patch.sel] = tukey
-        patch = _Patch(D, R_bl, quadric, o)
+        patch = _Patch(D, R_bl, quadric, o, g)
         patch.irls(np.compress(patch.sel, carried) if tukey is not None else None, 2 if o.robust else 1)
     return patch.result(tip, view)
 
@@ -419,12 +533,15 @@ class _Patch:
     """The patch in one local frame and its robust weighted fit.
 
     ``X`` rows: the basis [1, u, v, u², uv, v²] ([1, u, v] for a plane) of the scaled coordinates
-    u = x_l/R, v = y_l/R of the points within the tangent radius and slab, then their scaled heights
-    w = z_l/R (one product X·diag(weights)·Xᵀ gives the normal matrix and its right-hand side);
-    ``base``: kernel weights; ``sel``: which points of D are in the patch.
+    u = x_l/R, v = y_l/R of the points within the tangent radius and slab, then one 0/1 indicator row
+    per group with its own offset (``own``), then their scaled heights w = z_l/R (one product
+    X·diag(weights)·Xᵀ gives the normal matrix and its right-hand side); ``base``: kernel weights;
+    ``sel``: which points of D are in the patch; ``k`` basis functions, ``nu`` unknowns.
     """
 
-    def __init__(self, D: np.ndarray, R_bl: np.ndarray, quadric: bool, o: FitOptions) -> None:
+    def __init__(
+        self, D: np.ndarray, R_bl: np.ndarray, quadric: bool, o: FitOptions, groups: np.ndarray | None
+    ) -> None:
         R = o.patch_radius_m
         M = R_bl.T * (1.0 / R)
         k = 6 if quadric else 3
@@ -449,22 +566,44 @@ class _Patch:
                 f"{m} points lie within patch_radius_m = {R:g} m of the tip in the tangent plane and "
                 f"slab_m = {o.slab_m:g} m of it; need min_points = {o.min_points}"
             )
-        self.k = k
-        self.X, self.w = C[: k + 1], C[k]
-        self._coef = np.zeros(k + 1)  # [−β, 1]: coef @ X is the residual w − β·basis
-        self._coef[k] = 1.0
+        self.k, self.R_bl, self.quadric, self.o = k, R_bl, quadric, o
+        self.labels: np.ndarray | None = None
+        self.ref, self.own = 0, np.zeros(0, np.int64)
+        if groups is None:
+            self.X = C[: k + 1]
+        else:
+            self.X = self._with_offsets(C, np.compress(sel, groups))
+        self.nu = nu = len(self.X) - 1
+        self.w = C[k]
+        self._coef = np.zeros(nu + 1)  # [−β, 1]: coef @ X is the residual w − β·(basis, indicators)
+        self._coef[nu] = 1.0
         if o.kernel:
             base = np.subtract(1.0, C[k + 1])
             base *= base
             self.base: np.ndarray | None = base
         else:
             self.base = None
-        self.R_bl, self.quadric, self.o = R_bl, quadric, o
-        self.beta = np.zeros(k)
+        self.beta = np.zeros(nu)
         self.r = self.w
-        self.M = np.eye(k)
+        self.M = np.eye(nu)
         self.tukey: np.ndarray | None = None
         self.iterations = 0
+
+    def _with_offsets(self, C: np.ndarray, labels: np.ndarray) -> np.ndarray:
+        """The rows of X for the patch C (k + 2, m) of points labelled ``labels`` (m,): the basis, an
+        indicator row for each group with its own offset, then w; sets ``labels``, ``ref`` and ``own``."""
+        k, o = self.k, self.o
+        counts = np.bincount(labels)
+        self.labels, self.ref = labels, int(np.argmax(counts))
+        need = max(o.min_points / 2, OWN_OFFSET_FRACTION * self.m)
+        own = np.flatnonzero(counts >= need)
+        self.own = own = own[own != self.ref]
+        X = np.empty((k + len(own) + 1, self.m))
+        X[:k] = C[:k]
+        for j, label in enumerate(own.tolist()):
+            np.equal(labels, label, out=X[k + j])
+        X[-1] = C[k]
+        return X
 
     def plane_weights(self) -> np.ndarray:
         """The robust start: Tukey weights, with a loose constant (3 × tukey_c), of the heights about their
@@ -491,23 +630,23 @@ class _Patch:
     def irls(self, tukey: np.ndarray | None, solves: int) -> np.ndarray | None:
         """``solves`` weighted solves starting from the robust weights ``tukey`` (m,) (None: all 1);
         return (and keep) the robust weights of the final residuals (None when not robust)."""
-        k = self.k
+        nu = self.nu
         for it in range(solves):
             if tukey is None:
                 wts = self.base
             else:
                 wts = tukey if self.base is None else self.base * tukey
             G = (self.X if wts is None else self.X * wts) @ self.X.T  # [[M, rhs], [rhsᵀ, ·]]
-            M = G[:k, :k]
+            M = G[:nu, :nu]
             try:
-                beta = np.linalg.solve(M, G[:k, k])
+                beta = np.linalg.solve(M, G[:nu, nu])
             except np.linalg.LinAlgError:
                 raise DegenerateGeometry(
                     f"the {self.m} patch points do not determine a {'quadric' if self.quadric else 'plane'} "
                     "(singular normal equations): they cluster or lie on a line"
                 ) from None
             self.beta, self.M, self.iterations = beta, M, it + 1
-            np.negative(beta, out=self._coef[:k])
+            np.negative(beta, out=self._coef[:nu])
             self.r = self._coef @ self.X
             if not self.o.robust:
                 return None
@@ -536,9 +675,7 @@ class _Patch:
         if mahal <= o.max_tip_outside:
             return
         R = o.patch_radius_m
-        h11, h12, h22 = 2 * self.beta[3] / R, self.beta[4] / R, 2 * self.beta[5] / R  # height Hessian, 1/m
-        kappa = abs((h11 + h22) / 2) + math.hypot((h11 - h22) / 2, h12)
-        turn = kappa * math.hypot(cu, cv) * R
+        turn = self.kappa() * math.hypot(cu, cv) * R
         if turn > o.max_extrapolated_turn_rad:
             raise DegenerateGeometry(
                 f"the tip lies outside the seen surface (Mahalanobis distance {mahal:.1f} > max_tip_outside = "
@@ -546,6 +683,28 @@ class _Patch:
                 f"the tip (> max_extrapolated_turn_rad = {math.degrees(o.max_extrapolated_turn_rad):.0f}°): "
                 "the normal would be an extrapolation; is one camera's view blocked?"
             )
+
+    def _group_offsets(self) -> tuple[dict[int, float], float]:
+        """(label → the group's sheet height (m) above the mean sheet, the mean sheet's height (m) above
+        the reference sheet): the mean is the final-weight average of the groups' sheets; ({}, 0) without
+        groups."""
+        if self.labels is None:
+            return {}, 0.0
+        d = np.zeros(int(self.labels.max()) + 1)
+        d[self.own] = self.beta[self.k :] * self.o.patch_radius_m
+        if self.tukey is not None:
+            wts = self.tukey if self.base is None else self.base * self.tukey
+        else:
+            wts = np.ones(self.m) if self.base is None else self.base
+        mean = float(np.bincount(self.labels, weights=wts, minlength=len(d)) @ d) / float(wts.sum())
+        present = np.flatnonzero(np.bincount(self.labels)).tolist()
+        return {label: float(d[label] - mean) for label in present}, mean
+
+    def kappa(self) -> float:
+        """Largest absolute principal curvature (1/m) of the fitted quadric at the tip (small slopes)."""
+        R = self.o.patch_radius_m
+        h11, h12, h22 = 2 * self.beta[3] / R, self.beta[4] / R, 2 * self.beta[5] / R  # height Hessian, 1/m
+        return abs((h11 + h22) / 2) + math.hypot((h11 - h22) / 2, h12)
 
     def normal_b(self) -> np.ndarray:
         """(3,) unit normal at the tip in {b} (eq. 5 in the local frame)."""
@@ -590,7 +749,9 @@ class _Patch:
             self._check_support()
         coeffs = np.zeros(6)
         k = self.k  # metres from the scaled coefficients: z = R·w, x = R·u, y = R·v
-        coeffs[:k] = self.beta * np.array([R, 1.0, 1.0, 1.0 / R, 1.0 / R, 1.0 / R][:k])
+        coeffs[:k] = self.beta[:k] * np.array([R, 1.0, 1.0, 1.0 / R, 1.0 / R, 1.0 / R][:k])
+        offsets, mean = self._group_offsets()
+        coeffs[0] += mean  # the mean sheet (the reference sheet when there are no groups: mean 0)
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = self.R_bl, tip
         return SurfaceFit(
@@ -605,4 +766,5 @@ class _Patch:
             tip_on_surface_b=tip + coeffs[0] * self.R_bl[:, 2],
             patch_radius_m=R,
             iterations=self.iterations,
+            group_offsets_m=offsets,
         )

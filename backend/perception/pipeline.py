@@ -37,6 +37,10 @@ class PerceptionConfig:
         spacing at 14 cm and the whole pipeline within a few milliseconds).
     max_points_per_camera: budget of deprojected points per camera (thinned by a fixed index step).
     display_points: at most this many fused points (with colours) are returned for display.
+    camera_offsets: label each fused point with its camera (0 left, 1 right) so the "quadric" and
+        "plane" fits solve one surface plus a height offset per camera (``fit_surface``'s ``groups``):
+        an unknown calibration error between the cameras then shifts the sheets, not the normal.
+        False fits one sheet through both clouds. "nearest" always fits one plane.
     """
 
     mask: MaskConfig = field(default_factory=MaskConfig)
@@ -45,6 +49,7 @@ class PerceptionConfig:
     stride: int = 4
     max_points_per_camera: int = 40000
     display_points: int = 8000
+    camera_offsets: bool = True
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -53,6 +58,10 @@ class PerceptionConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise InvalidInput(f"perception {name} must be an integer >= 1, got {v!r}")
+        if not isinstance(self.camera_offsets, bool):
+            raise InvalidInput(
+                f"perception camera_offsets must be true or false, got {self.camera_offsets!r}"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +145,8 @@ class Perception:
 
         Each camera's frame is masked and deprojected on the ``stride`` grid, both clouds are fused into
         {b} (eq. 2), and the fit gets the fused points within sqrt(patch_radius_m² + slab_m²) of the tip
-        (every point its patch can use), so its point budget is spent around the tip.
+        (every point its patch can use), so its point budget is spent around the tip; with
+        ``camera_offsets`` each carries its camera's label (its index in ``CAMERAS``).
 
         Returns:
             A :class:`PerceptionResult`; refusals (bad input, too few points, degenerate geometry) are
@@ -222,4 +232,9 @@ class Perception:
                 f"only {len(crop)} of {len(fused)} points lie within {math.sqrt(self._crop2) * 100:.1f} cm of the "
                 f"probe tip; the fit needs min_points = {o.min_points} (is the probe over the body?)"
             )
-        return fit_with_options(crop, tip, self.cfg.model, view, o)
+        groups = None
+        if self.cfg.camera_offsets and self.cfg.model != "nearest":
+            labels = np.zeros(len(fused), np.uint8)  # fuse orders the points as CAMERAS: left, then right
+            labels[counts.get(CAMERAS[0], 0) :] = 1
+            groups = np.compress(near, labels)
+        return fit_with_options(crop, tip, self.cfg.model, view, o, groups)

@@ -1,108 +1,255 @@
-"""``omnitilt experiment surface-models``: the paper's Fig. 4 — quadric vs plane vs nearest-point.
+"""``omnitilt experiment surface-models``: the paper's Fig. 4 on the twin — quadric vs plane vs nearest-point.
 
-Static sequences of a flat plate, an abdomen (breathing off) and a forearm (radius 3.5 cm), each seen
-by both wrist cameras for ``--frames`` frames of 848×480 with fresh D405-like noise every frame (depth
-noise growing with z², quantisation, holes, flying pixels at depth edges, ``--outliers`` along the
-rays). Until the twin renders these scenes, the frames come from ``backend.perception.synthetic``, whose
-surfaces have the same geometry and whose ground truth is exact.
+Sequences (twin scenarios): the flat plate, the abdomen breathing (as the paper's in-vivo abdomen), the
+abdomen with breathing off, and the forearm (cylinder of radius 3.5 cm). In each, the probe is placed
+normal to the skin at the scenario's target, pressed ``--press-mm`` into it, and held still (zero joint
+velocity) while both wrist D405s render ``--frames`` frame pairs at the camera rate, each with its own
+noise, holes and flying pixels, and with the twin's unknown camera mounting error.
 
-Each frame goes through the perception pipeline once per model ("quadric", "plane", "nearest"); the
-paper's own formulation (eq. 4 by ``lstsq`` in {b}, eq. 5 at the tip, on the same points the fit sees)
-is added as a fourth row. Per model and surface:
+Each pair goes through the backend's pipeline (``backend.perception.Perception`` with the backend's
+configuration, ``backend.config``) once per model ("quadric", "plane", "nearest"), with the robot pose
+of the frames' time; the paper's own formulation (eq. 4 by ``lstsq`` in {b}, eq. 5 at the tip, on the
+fused points within the pipeline's crop radius of the tip) is a fourth row. ``perception.fit.max_rmse_m``
+is relaxed to 50 mm (``RELAXED``) so that the plane reports on the forearm too. Per model and sequence:
 
-(``max_rmse_m`` is relaxed to 50 mm here so that every model reports on every frame.)
+- point-fitting rmse: the fit's own inlier rmse, and the rmse of the quadric and the plane over the same
+  patch: the fused points within the patch radius of the true contact point in the true tangent plane
+  (and within the slab) that lie within ``SKIN_BAND_M`` of the true skin (the twin's ground truth; this
+  leaves out flying pixels and stray housing points, which no smooth surface should fit), and the same
+  over every fused point of the patch ("raw"). The paper's Fig. 4d, reported as the quadric's reduction
+  relative to the plane (of the medians);
+- frame-to-frame normal change (the paper's Fig. 4e). On the breathing abdomen it includes real motion:
+  the true normal's own change is printed beside it, and the jitter column separates the two: the change
+  of the estimate's error, ``|(n_k − t_k) − (n_k−1 − t_k−1)|`` for estimates n and true normals t;
+- angular error against the twin's true normal, which the paper could not measure.
 
-- point-fitting rmse: the fit's own inlier rmse, and the rmse over the common patch (every fused point
-  within the patch radius of the tip in the true tangent plane) of the quadric and the plane — the
-  paper's Fig. 4d, reported as the quadric's reduction relative to the plane;
-- frame-to-frame normal change (the paper's Fig. 4e; the surfaces do not move);
-- angular error against the true normal, which the paper could not measure.
+The verdict checks the paper's two claims on every sequence: the quadric fits the patch better than the
+plane (on the flat plate, where both are exact, no worse than ``FLAT_TOLERANCE``), and its normal
+changes less from frame to frame than the nearest-point normal; and that the probe stayed in contact.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
-import json
 import math
-import sys
-from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from backend.perception import Perception, PerceptionConfig, deproject, fuse, mask_frame
-from backend.perception import synthetic as syn
+from backend.config import BackendConfig, ConfigError, load_config
+from backend.perception import Perception
+from backend.perception.deprojection import deproject_pixels, grid_pixels
+from backend.perception.fusion import fuse
+from backend.perception.masking import mask_grid
+from bus.calibration import load_calibration
 from omnitilt.bench.perception import angle_deg, paper_normal
+from omnitilt.experiments import _common as c
 
-SURFACES = ("flat", "abdomen", "forearm")
+#: sequence label → (scenario, scenario overrides applied before ``--set``)
+SEQUENCES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "flat": ("flat", ()),
+    "abdomen": ("abdomen", ("respiration.enabled=true",)),
+    "abdomen-still": ("abdomen", ("respiration.enabled=false",)),
+    "forearm": ("forearm", ()),
+}
+#: the paper's surface each sequence stands for (its in-vivo abdomen breathed)
+PAPER_SURFACE = {"flat": "flat", "abdomen": "abdomen", "abdomen-still": "abdomen", "forearm": "forearm"}
 MODELS = ("quadric", "plane", "nearest")
 PAPER_ROW = "paper eq. 4 in {b}"
+ROWS = (*MODELS, PAPER_ROW)
+RELAXED = ("perception.fit.max_rmse_m=0.05",)  # keep the plane on the forearm, to compare
+FLAT_TOLERANCE = 0.01  # on a plane the quadric's patch rmse may exceed the plane's by this fraction
+SKIN_BAND_M = 0.002  # a patch point within this of the true skin is a skin point (noise + calibration ≪ 2 mm)
 #: Fig. 4 of the paper: median rmse reduction of the quadric relative to the plane per surface, and the
 #: range over the three surfaces of the median frame-to-frame normal change (degrees).
-PAPER = {
+PAPER: dict[str, dict[str, Any]] = {
     "rmse_reduction_pct": {"flat": 13.2, "abdomen": 11.8, "forearm": 77.9},
     "normal_change_deg": {"quadric": (0.32, 1.09), "nearest": (5.09, 6.56)},
 }
 
 
-def _sequence(name: str, frames: int, sensor: syn.SensorModel, cfg: PerceptionConfig, seed: int) -> dict:
-    surface, where = syn.named_surface(name)
-    scene = syn.Scene(surface, syn.probe_on_surface(surface, **where))
-    cal = scene.calibration
-    views = {cid: syn.render_view(scene, cid, 848, 480) for cid in ("left", "right")}
-    fit_cfg = dataclasses.replace(cfg.fit, max_rmse_m=0.05)  # keep the plane on the forearm, to compare
-    pipelines = {m: Perception(dataclasses.replace(cfg, model=m, fit=fit_cfg), cal) for m in MODELS}
-    rng = np.random.default_rng(seed)
-    truth, tip, view = scene.true_normal_b, scene.tip_b, -scene.T_b_p[:3, 2]
-    rows = {m: {"normal": [], "rmse_m": [], "common_rmse_m": [], "refused": 0} for m in (*MODELS, PAPER_ROW)}
-    R = cfg.fit.patch_radius_m
-    for k in range(frames):
-        pair = {cid: syn.sensor_frame(v, rng, sensor, seq=k, stamp_s=k / 30) for cid, v in views.items()}
-        clouds = []
-        for cid in ("left", "right"):
-            f = pair[cid]
-            mask = mask_frame(f.depth, f.color, f.depth_scale_m, cfg.mask, stride=cfg.stride)
-            clouds.append(deproject(f.depth, f.K, f.depth_scale_m, mask, stride=cfg.stride))
-        P = np.asarray(fuse(clouds[0], clouds[1], scene.T_b_p, cal), dtype=np.float64)
-        d = P - tip
-        h = d @ truth
-        common = P[(np.einsum("ij,ij->i", d, d) - h * h <= R * R) & (np.abs(h) <= cfg.fit.slab_m)]
-        near = P[np.einsum("ij,ij->i", d, d) <= R * R + cfg.fit.slab_m**2]
+def _fused(frames: dict[str, Any], T_b_p: np.ndarray, per: Perception) -> np.ndarray:
+    """(N, 3) float64 fused points in {b} of one pair: the pipeline's own mask, stride grid, point
+    budget, deprojection and eq. 2 (the points its fit crops from)."""
+    cfg = per.cfg
+    clouds = []
+    for cid in ("left", "right"):
+        f = frames[cid]
+        grid = mask_grid(f.depth, f.color, f.depth_scale_m, cfg.mask, stride=cfg.stride)
+        rows, cols = grid_pixels(grid, cfg.stride, cfg.max_points_per_camera)
+        clouds.append(deproject_pixels(f.depth, f.K, f.depth_scale_m, rows, cols))
+    return np.asarray(fuse(clouds[0], clouds[1], T_b_p, per.calibration), dtype=np.float64)
+
+
+def _skin_distance(twin: Any, points_b: np.ndarray) -> np.ndarray:
+    """(N,) signed distance (m, positive outside) of points (N, 3) in {b} from the twin's true skin now."""
+    T_b_body = twin.T_b_body()
+    P_body = (points_b - T_b_body[:3, 3]) @ T_b_body[:3, :3]
+    return twin.patient.skin_body.foot(P_body, iterations=4)[2]
+
+
+def _median(x: list[float]) -> float | None:
+    return float(np.median(x)) if x else None
+
+
+def _iqr(x: list[float]) -> list[float] | None:
+    return [float(v) for v in np.percentile(x, (25, 75))] if x else None
+
+
+def _summary(row: dict[str, Any], truths: np.ndarray) -> dict[str, Any]:
+    """Medians and series of one model's per-frame results (None entries: refused frames)."""
+    normals = row["normal"]
+    change, jitter, err = [], [], []
+    for k, n in enumerate(normals):
+        if n is None:
+            continue
+        err.append(angle_deg(n, truths[k]))
+        if k > 0 and normals[k - 1] is not None:
+            change.append(angle_deg(n, normals[k - 1]))
+            e = (n - truths[k]) - (normals[k - 1] - truths[k - 1])
+            jitter.append(math.degrees(float(np.linalg.norm(e))))
+    rmse = [x * 1e3 for x in row["rmse_m"]]
+    patch = [x * 1e3 for x in row["patch_rmse_m"]]
+    raw = [x * 1e3 for x in row["raw_patch_rmse_m"]]
+    return {
+        "frames": len(err),
+        "refused": len(normals) - len(err),
+        "refusals": row["reasons"],
+        "rmse_mm_median": _median(rmse),
+        "patch_rmse_mm_median": _median(patch),
+        "patch_rmse_mm_iqr": _iqr(patch),
+        "raw_patch_rmse_mm_median": _median(raw),
+        "normal_change_deg_median": _median(change),
+        "normal_change_deg_iqr": _iqr(change),
+        "jitter_deg_median": _median(jitter),
+        "error_deg_median": _median(err),
+        "error_deg_iqr": _iqr(err),
+        "error_deg_p95": float(np.percentile(err, 95)) if err else None,
+        "series": {
+            "rmse_mm": rmse,
+            "patch_rmse_mm": patch,
+            "raw_patch_rmse_mm": raw,
+            "normal_change_deg": change,
+            "error_deg": err,
+        },
+    }
+
+
+def _sequence(
+    label: str, args: argparse.Namespace, backend: BackendConfig, progress: c.Progress
+) -> dict[str, Any]:
+    """Render one still-probe sequence on the twin and run every model on each of its frame pairs."""
+    from drivers.twin import IKError, ScenarioError, Twin, load_scenario
+
+    scene, sets = SEQUENCES[label]
+    try:
+        scenario = load_scenario(scene, [*sets, *args.set])
+    except ScenarioError as exc:
+        raise c.ExperimentError(f"{label}: scenario {scene!r}: {exc}") from None
+    twin = Twin(scenario)
+    try:
+        twin.place_probe(standoff_m=-args.press_mm / 1000.0)
+    except IKError as exc:
+        raise c.ExperimentError(f"{label}: the probe cannot be placed on the target: {exc}") from None
+    first = twin.truth()
+    if not first.in_contact:
+        raise c.ExperimentError(
+            f"{label}: the probe pressed {args.press_mm} mm into the skin is not in contact "
+            f"(true force {first.force_n:.2f} N); use a larger --press-mm"
+        )
+    calibration = load_calibration()  # the backend core's default calibration
+    pipelines = {m: Perception(dataclasses.replace(backend.perception, model=m), calibration) for m in MODELS}
+    fit = backend.perception.fit
+    R2, slab = fit.patch_radius_m**2, fit.slab_m
+    crop2 = R2 + slab**2
+    dt = 1.0 / twin.camera_hz
+    hold = np.zeros(7)
+    breathing = scenario.respiration.enabled
+    progress(
+        twin.t,
+        f"{label}: {scenario.description}; breathing {'on' if breathing else 'off'}; probe pressed "
+        f"{args.press_mm:.1f} mm ({first.force_n:.2f} N), {args.frames} pairs at {twin.camera_hz:.0f} Hz",
+    )
+    rows: dict[str, dict[str, Any]] = {
+        m: {"normal": [], "rmse_m": [], "patch_rmse_m": [], "raw_patch_rmse_m": [], "reasons": {}}
+        for m in ROWS
+    }
+    truths, forces, contact, tips, n_points, n_patch, skin_fraction = [], [], [], [], [], [], []
+    for k in range(args.frames):
+        frames = {f.camera_id: f for f in twin.camera_frames()}
+        truth = twin.truth()
+        T_b_p = twin.robot_state().T_b_p
+        tip, view = T_b_p[:3, 3], -T_b_p[:3, 2]
+        P = _fused(frames, T_b_p, pipelines["quadric"])
+        d = P - truth.contact_b
+        h = d @ truth.normal_b
+        raw = P[(np.einsum("ij,ij->i", d, d) - h * h <= R2) & (np.abs(h) <= slab)]
+        patch = raw[np.abs(_skin_distance(twin, raw)) <= SKIN_BAND_M]
+        dt_tip = P - tip
+        near = P[np.einsum("ij,ij->i", dt_tip, dt_tip) <= crop2]
+        if min(len(patch), len(near)) < fit.min_points:
+            raise c.ExperimentError(
+                f"{label}, pair {k}: {len(patch)} fused points on the true skin within the patch and "
+                f"{len(near)} near the tip (of {len(P)}); at least min_points = {fit.min_points} of each "
+                "are needed: the cameras do not see the contact"
+            )
         for m, per in pipelines.items():
-            res = per.process(pair, scene.T_b_p)
+            res = per.process(frames, T_b_p)
             row = rows[m]
             if res.fit is None:
-                row["refused"] += 1
+                row["normal"].append(None)
+                reason = type(res.error).__name__
+                row["reasons"][reason] = row["reasons"].get(reason, 0) + 1
                 continue
-            row["normal"].append(res.fit.normal)
-            row["rmse_m"].append(res.fit.rmse_m)
-            row["common_rmse_m"].append(float(np.sqrt(np.mean(res.fit.residuals(common) ** 2))))
+            row["normal"].append(np.asarray(res.fit.normal, dtype=np.float64))
+            row["rmse_m"].append(float(res.fit.rmse_m))
+            row["patch_rmse_m"].append(float(np.sqrt(np.mean(res.fit.residuals(patch) ** 2))))
+            row["raw_patch_rmse_m"].append(float(np.sqrt(np.mean(res.fit.residuals(raw) ** 2))))
         rows[PAPER_ROW]["normal"].append(paper_normal(near, tip, view))
-    out: dict = {"truth": truth.tolist(), "models": {}}
-    for m, row in rows.items():
-        normals = np.array(row["normal"])
-        change = [angle_deg(a, b) for a, b in itertools.pairwise(normals)]
-        err = [angle_deg(n, truth) for n in normals]
-        out["models"][m] = {
-            "frames": len(normals),
-            "refused": row["refused"],
-            "rmse_mm_median": float(np.median(row["rmse_m"]) * 1e3) if row["rmse_m"] else None,
-            "common_rmse_mm_median": float(np.median(row["common_rmse_m"]) * 1e3)
-            if row["common_rmse_m"]
-            else None,
-            "normal_change_deg_median": float(np.median(change)) if change else None,
-            "error_deg_median": float(np.median(err)) if err else None,
-            "error_deg_p95": float(np.percentile(err, 95)) if err else None,
-            "series": {
-                "rmse_mm": [x * 1e3 for x in row["rmse_m"]],
-                "common_rmse_mm": [x * 1e3 for x in row["common_rmse_m"]],
-                "normal_change_deg": change,
-                "error_deg": err,
-            },
-        }
-    q, p = out["models"]["quadric"]["common_rmse_mm_median"], out["models"]["plane"]["common_rmse_mm_median"]
+        truths.append(truth.normal_b)
+        forces.append(truth.force_n)
+        contact.append(truth.in_contact)
+        tips.append(tip)
+        n_points.append(len(P))
+        n_patch.append(len(raw))
+        skin_fraction.append(len(patch) / len(raw) if len(raw) else math.nan)
+        if (k + 1) % max(1, args.frames // 4) == 0 and k + 1 < args.frames:
+            progress(twin.t, f"{label}: {k + 1} of {args.frames} pairs")
+        twin.step(dt, hold)
+    T = np.array(truths)
+    truth_change = [angle_deg(a, b) for a, b in zip(T[1:], T[:-1])]
+    out: dict[str, Any] = {
+        "scenario": scene,
+        "overrides": [*sets, *args.set],
+        "breathing": breathing,
+        "shape": scenario.body.shape,
+        "camera_mode": scenario.cameras.mode,
+        "camera_hz": twin.camera_hz,
+        "fused_points_median": float(np.median(n_points)),
+        "patch_points_median": float(np.median(n_patch)),
+        "patch_skin_fraction_median": float(np.median(skin_fraction)),
+        "truth_normal_change_deg_median": _median(truth_change),
+        "truth_normal_change_deg_iqr": _iqr(truth_change),
+        "truth_normal_range_deg": float(max(angle_deg(t, T[0]) for t in T)),
+        "force_n": [float(min(forces)), float(max(forces))],
+        "in_contact_fraction": float(np.mean(contact)),
+        "tip_motion_mm": float(np.max(np.linalg.norm(np.array(tips) - tips[0], axis=1)) * 1e3),
+        "models": {m: _summary(row, T) for m, row in rows.items()},
+        "truth_series": {"normal_change_deg": truth_change, "force_n": forces},
+    }
+    q = out["models"]["quadric"]["patch_rmse_mm_median"]
+    p = out["models"]["plane"]["patch_rmse_mm_median"]
     out["rmse_reduction_pct"] = 100.0 * (1.0 - q / p) if q is not None and p else None
+    qr = out["models"]["quadric"]["raw_patch_rmse_mm_median"]
+    pr = out["models"]["plane"]["raw_patch_rmse_mm_median"]
+    out["raw_rmse_reduction_pct"] = 100.0 * (1.0 - qr / pr) if qr is not None and pr else None
+    qm = out["models"]["quadric"]
+    progress(
+        twin.t,
+        f"{label}: done; quadric patch rmse {_fmt(q, '.3f')} mm (plane {_fmt(p, '.3f')}), "
+        f"error {_fmt(qm['error_deg_median'], '.2f')}° median",
+    )
     return out
 
 
@@ -110,144 +257,289 @@ def _fmt(v: float | None, spec: str) -> str:
     return "-" if v is None else format(v, spec)
 
 
-def report(result: dict) -> list[str]:
-    lines = [
-        f"{result['frames']} frames per surface, 848x480 pairs, outliers {100 * result['outliers']:.0f} %, stride "
-        f"{result['stride']}, patch radius {result['patch_radius_m'] * 100:.1f} cm; max_rmse_m relaxed to 50 mm so that "
-        "the plane reports on the forearm too",
-        "rmse: the fit's own inlier rmse; patch rmse: over every fused point within the patch radius (true tangent "
-        "plane); err: angle to the true normal",
-        "",
-        f"{'surface':<9} {'model':<20} {'rmse mm':>8} {'patch rmse mm':>14} {'Δn/frame °':>11} "
-        f"{'err med °':>10} {'err p95 °':>10} {'refused':>8}",
-    ]
-    for s in SURFACES:
-        seq = result["surfaces"][s]
-        for m, r in seq["models"].items():
-            lines.append(
-                f"{s:<9} {m:<20} {_fmt(r['rmse_mm_median'], '.3f'):>8} {_fmt(r['common_rmse_mm_median'], '.3f'):>14} "
-                f"{_fmt(r['normal_change_deg_median'], '.3f'):>11} {_fmt(r['error_deg_median'], '.3f'):>10} "
-                f"{_fmt(r['error_deg_p95'], '.3f'):>10} {r['refused']:>8}"
+def _range(values: list[float | None]) -> str:
+    vals = [v for v in values if v is not None]
+    return f"{min(vals):.2f}–{max(vals):.2f}°" if vals else "-"
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    try:
+        backend = load_config(args.config, [*RELAXED, *args.backend_set])
+    except ConfigError as exc:
+        raise c.ExperimentError(f"backend configuration: {exc}") from None
+    progress = c.Progress(args.quiet)
+    sequences = {label: _sequence(label, args, backend, progress) for label in SEQUENCES}
+    checks = {}
+    for label, s in sequences.items():
+        m = s["models"]
+        q, p = m["quadric"]["patch_rmse_mm_median"], m["plane"]["patch_rmse_mm_median"]
+        if s["shape"] == "plane":  # a plane is a quadric: the extra terms can only fit noise
+            checks[f"{label}: quadric patch rmse within {FLAT_TOLERANCE:.0%} of the plane's"] = (
+                q is not None and p is not None and q <= (1.0 + FLAT_TOLERANCE) * p
             )
-        lines.append("")
-    lines.append("beside the paper (Fig. 4; medians)")
-    lines.append(f"   {'':<44} {'ours':>14} {'paper':>14}")
-    for s in SURFACES:
-        ours = result["surfaces"][s]["rmse_reduction_pct"]
-        lines.append(
-            f"   {'quadric vs plane patch-rmse reduction, ' + s:<44} {_fmt(ours, '.1f') + ' %':>14} "
-            f"{PAPER['rmse_reduction_pct'][s]:>12.1f} %"
+        else:
+            checks[f"{label}: quadric patch rmse below the plane's"] = (
+                q is not None and p is not None and q < p
+            )
+        qc, nc = m["quadric"]["normal_change_deg_median"], m["nearest"]["normal_change_deg_median"]
+        checks[f"{label}: quadric normal changes less than nearest-point"] = (
+            qc is not None and nc is not None and qc < nc
         )
+        checks[f"{label}: probe in contact in every frame"] = s["in_contact_fraction"] == 1.0
+    fit = backend.perception.fit
+    return {
+        "frames": args.frames,
+        "press_mm": args.press_mm,
+        "stride": backend.perception.stride,
+        "patch_radius_m": fit.patch_radius_m,
+        "slab_m": fit.slab_m,
+        "max_rmse_m": fit.max_rmse_m,
+        "scenario_overrides": list(args.set),
+        "backend_overrides": [*RELAXED, *args.backend_set],
+        "source": "twin D405 frame pairs (drivers.twin), probe held still in contact",
+        "paper": PAPER,
+        "sequences": sequences,
+        "checks": checks,
+    }
+
+
+def report(res: dict[str, Any]) -> int:
+    first = next(iter(res["sequences"].values()))
+    print(
+        f"\n{res['frames']} twin frame pairs per sequence ({first['camera_mode']} at {first['camera_hz']:.0f} Hz), "
+        f"probe pressed {res['press_mm']:.1f} mm and held still; stride {res['stride']}, patch radius "
+        f"{res['patch_radius_m'] * 100:.1f} cm; max_rmse_m relaxed to {res['max_rmse_m'] * 1000:.0f} mm so that "
+        "the plane reports on the forearm too"
+    )
+    print(
+        "rmse: the fit's own inlier rmse; patch rmse: over the fused points within the patch radius of the "
+        f"true contact (true tangent plane) that lie within {SKIN_BAND_M * 1000:.0f} mm of the true skin; raw: over "
+        "every fused point there;\nΔn: frame-to-frame normal change; jitter: frame-to-frame change of the error "
+        "against the true normal; err: angle to the true normal; all medians\n"
+    )
+    rows = []
+    for label, s in res["sequences"].items():
+        for m, r in s["models"].items():
+            rows.append(
+                [
+                    label,
+                    m,
+                    f"{r['frames']}/{r['frames'] + r['refused']}",
+                    _fmt(r["rmse_mm_median"], ".3f"),
+                    _fmt(r["patch_rmse_mm_median"], ".3f"),
+                    _fmt(r["raw_patch_rmse_mm_median"], ".3f"),
+                    _fmt(r["normal_change_deg_median"], ".3f"),
+                    _fmt(r["jitter_deg_median"], ".3f"),
+                    _fmt(r["error_deg_median"], ".3f"),
+                    _fmt(r["error_deg_p95"], ".3f"),
+                ]
+            )
+        rows.append(
+            [
+                label,
+                "true normal (twin)",
+                "",
+                "",
+                "",
+                "",
+                _fmt(s["truth_normal_change_deg_median"], ".3f"),
+                "",
+                "",
+                f"range {s['truth_normal_range_deg']:.2f}",
+            ]
+        )
+    print(
+        c.table(
+            [
+                "sequence",
+                "model",
+                "fits",
+                "rmse mm",
+                "patch rmse mm",
+                "raw mm",
+                "Δn °",
+                "jitter °",
+                "err °",
+                "err p95 °",
+            ],
+            rows,
+            "per sequence and model",
+        )
+    )
+    print()
+    ctx = [
+        [
+            label,
+            s["breathing"],
+            f"{s['force_n'][0]:.2f}–{s['force_n'][1]:.2f}",
+            f"{100 * s['in_contact_fraction']:.0f} %",
+            f"{s['tip_motion_mm']:.3f}",
+            f"{s['fused_points_median']:.0f}",
+            f"{s['patch_points_median']:.0f}",
+            f"{100 * s['patch_skin_fraction_median']:.1f} %",
+        ]
+        for label, s in res["sequences"].items()
+    ]
+    print(
+        c.table(
+            [
+                "sequence",
+                "breathing",
+                "true force N",
+                "in contact",
+                "tip motion mm",
+                "fused points",
+                "patch points",
+                "skin points",
+            ],
+            ctx,
+            "contact and points (medians)",
+        )
+    )
+    print()
+    seqs = res["sequences"]
+    cmp_rows = []
+    for label, s in seqs.items():
+        cmp_rows.append(
+            [
+                f"quadric vs plane patch-rmse reduction, {label}",
+                f"{_fmt(s['rmse_reduction_pct'], '.1f')} % (raw {_fmt(s['raw_rmse_reduction_pct'], '.1f')} %)",
+                f"{PAPER['rmse_reduction_pct'][PAPER_SURFACE[label]]:.1f} %",
+            ]
+        )
+    paper_three = ("flat", "abdomen", "forearm")
+    still_three = ("flat", "abdomen-still", "forearm")
     for m in ("quadric", "nearest"):
-        vals = [result["surfaces"][s]["models"][m]["normal_change_deg_median"] for s in SURFACES]
-        vals = [v for v in vals if v is not None]
         lo, hi = PAPER["normal_change_deg"][m]
-        rng = f"{min(vals):.2f}–{max(vals):.2f}°" if vals else "-"
-        lines.append(f"   {'frame-to-frame normal change, ' + m:<44} {rng:>14} {f'{lo:.2f}–{hi:.2f}°':>14}")
-    lines.append("   normal error against ground truth: measured above; the paper had none")
-    return lines
+        for which, names in (("flat, abdomen, forearm", paper_three), ("breathing off", still_three)):
+            cmp_rows.append(
+                [
+                    f"frame-to-frame normal change, {m} ({which})",
+                    _range([seqs[n]["models"][m]["normal_change_deg_median"] for n in names if n in seqs]),
+                    f"{lo:.2f}–{hi:.2f}°",
+                ]
+            )
+    cmp_rows.append(["normal error against the true normal", "above", "not measurable"])
+    print(c.table(["median", "omnitilt (twin)", "paper (Fig. 4)"], cmp_rows, "beside the paper"))
+    print("(the paper's abdomen was in vivo, breathing; its Fig. 4e surfaces were not moving)\n")
+    return c.verdict(res["checks"])
 
 
-def _plots(result: dict, out: Path) -> None:
-    import matplotlib
+def plot(res: dict[str, Any], plots_dir: str) -> None:
+    """Fig. 4d/4e-style bars: median patch rmse per model and sequence, median normal change per model
+    (with the true normal's own change), median error against the true normal; whiskers span the IQR."""
+    plt = c.pyplot()
+    colors = {
+        "quadric": "tab:red",
+        "plane": "tab:green",
+        "nearest": "tab:blue",
+        PAPER_ROW: "tab:gray",
+        "true normal": "black",
+    }
+    seqs = res["sequences"]
+    labels = list(seqs)
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out.mkdir(parents=True, exist_ok=True)
-    colors = {"quadric": "tab:red", "plane": "tab:green", "nearest": "tab:blue", PAPER_ROW: "tab:gray"}
-
-    def boxes(ax, key: str, models: tuple[str, ...], ylabel: str, title: str, log: bool = False) -> None:
-        data, pos, cols = [], [], []
-        for i, s in enumerate(SURFACES):
-            for j, m in enumerate(models):
-                data.append(result["surfaces"][s]["models"][m]["series"][key] or [math.nan])
-                pos.append(i * (len(models) + 1) + j)
-                cols.append(colors[m])
-        bp = ax.boxplot(data, positions=pos, widths=0.7, patch_artist=True, showfliers=False)
-        for patch, c in zip(bp["boxes"], cols):
-            patch.set_facecolor(c)
-            patch.set_alpha(0.6)
-        ax.set_xticks([i * (len(models) + 1) + (len(models) - 1) / 2 for i in range(len(SURFACES))], SURFACES)
+    def bars(ax: Any, key: str, models: tuple[str, ...], ylabel: str, title: str) -> np.ndarray:
+        width = 0.8 / len(models)
+        tops = np.zeros(len(labels))
+        for j, m in enumerate(models):
+            med, lo, hi = [], [], []
+            for s in labels:
+                if m == "true normal":  # drawn where the surface moves (elsewhere it is 0 up to rounding)
+                    moving = seqs[s]["breathing"]
+                    v = seqs[s][f"truth_{key}_median"] if moving else None
+                    q = seqs[s][f"truth_{key}_iqr"] if moving else None
+                else:
+                    r = seqs[s]["models"][m]
+                    v, q = r[f"{key}_median"], r[f"{key}_iqr"]
+                v = math.nan if v is None else v
+                med.append(v)
+                lo.append(v - q[0] if q else 0.0)
+                hi.append(q[1] - v if q else 0.0)
+            x = np.arange(len(labels)) + (j - (len(models) - 1) / 2) * width
+            ax.bar(x, med, width, color=colors[m], alpha=0.75, label=m)
+            ax.errorbar(x, med, yerr=[lo, hi], fmt="none", ecolor="0.2", elinewidth=0.8, capsize=2)
+            tops = np.fmax(tops, np.array(med) + np.array(hi))
+        ax.set_xticks(np.arange(len(labels)), labels)
         ax.set(ylabel=ylabel, title=title)
-        if log:
-            ax.set_yscale("log")
+        ax.set_yscale("log")
         ax.grid(True, axis="y", alpha=0.3)
-        ax.legend(
-            [plt.Rectangle((0, 0), 1, 1, fc=colors[m], alpha=0.6) for m in models],
-            models,
-            fontsize=8,
-            loc="upper center",
-            bbox_to_anchor=(0.5, -0.1),
-            ncol=len(models),
-        )
+        return tops
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5))
-    boxes(
-        axes[0], "common_rmse_mm", ("quadric", "plane"), "rmse over the patch (mm)", "(d) point-fitting rmse"
+    def legend(ax: Any) -> None:
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3)
+
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.4))
+    ax = axes[0]
+    tops = bars(ax, "patch_rmse_mm", ("quadric", "plane"), "rmse over the patch, skin points (mm)", "(d)")
+    for i, s in enumerate(labels):
+        red = seqs[s]["rmse_reduction_pct"]
+        paper = PAPER["rmse_reduction_pct"][PAPER_SURFACE[s]]
+        text = f"{_fmt(red, '.1f')} %\n(paper {paper:.1f} %)"
+        ax.annotate(text, (i, tops[i] * 1.15), ha="center", va="bottom", fontsize=8)
+    ax.set_ylim(bottom=0.05, top=float(np.nanmax(tops)) * 4)
+    ax.set_title("(d) point-fitting rmse; quadric's reduction vs the plane")
+    legend(ax)
+    ax = axes[1]
+    bars(ax, "normal_change_deg", (*ROWS, "true normal"), "frame-to-frame normal change (°)", "")
+    for m in ("quadric", "nearest"):
+        lo, hi = PAPER["normal_change_deg"][m]
+        ax.axhspan(lo, hi, color=colors[m], alpha=0.12, label=f"paper, {m} ({lo:.2f}–{hi:.2f}°)")
+    ax.set_ylim(bottom=0.01, top=10.0)
+    ax.set_title("(e) normal stability, probe still (bands: the paper's ranges)")
+    legend(ax)
+    ax = axes[2]
+    bars(ax, "error_deg", ROWS, "angle to the true normal (°)", "normal error (twin ground truth)")
+    legend(ax)
+    fig.suptitle(
+        f"surface models on the twin: {res['frames']} D405 frame pairs per sequence (bars: median, whiskers: IQR)"
     )
-    boxes(
-        axes[1],
-        "normal_change_deg",
-        (*MODELS, PAPER_ROW),
-        "frame-to-frame normal change (°)",
-        "(e) normal stability, static surfaces",
-        log=True,
-    )
-    boxes(
-        axes[2],
-        "error_deg",
-        (*MODELS, PAPER_ROW),
-        "angle to the true normal (°)",
-        "normal error (ground truth)",
-        log=True,
-    )
-    fig.suptitle(f"surface models, {result['frames']} synthetic D405 frame pairs per surface")
-    fig.tight_layout()
-    fig.savefig(out / "surface_models_fig4.png", dpi=110)
+    fig.subplots_adjust(left=0.05, right=0.99, bottom=0.2, top=0.88, wspace=0.22)
+    c.save_figure(fig, plots_dir, "surface_models_fig4.png")
     plt.close(fig)
 
 
 def main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(
+    p = argparse.ArgumentParser(
         prog="omnitilt experiment surface-models",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--json", type=Path, help="write the results as JSON to this path")
-    parser.add_argument("--plots", type=Path, help="write the Fig. 4d/e-style plot (PNG) into this directory")
-    parser.add_argument("--frames", type=int, default=100, help="frames per surface (default 100)")
-    parser.add_argument(
-        "--outliers",
-        type=float,
-        default=0.0,
-        help="fraction of depth pixels moved by up to ±2 cm along their ray (default 0)",
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON to PATH")
+    p.add_argument("--plots", metavar="DIR", help="write the Fig. 4d/e-style plot (PNG) into DIR")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario override for every sequence, e.g. seed=3 or cameras.mode=848x480 (repeatable)",
     )
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
+    p.add_argument(
+        "--backend-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="backend configuration override, e.g. perception.fit.patch_radius_m=0.03 (repeatable)",
+    )
+    p.add_argument("--config", metavar="TOML", help="backend configuration file")
+    p.add_argument(
+        "--frames", type=int, default=150, help="frame pairs per sequence (default 150: 5 s at 30 Hz)"
+    )
+    p.add_argument(
+        "--press-mm", type=float, default=2.0, help="how far the still probe is pressed into the skin (mm)"
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
+    args = p.parse_args(argv)
     if args.frames < 2:
-        parser.error(f"--frames must be at least 2 (a frame-to-frame change needs two), got {args.frames}")
-    cfg = PerceptionConfig()
-    sensor = syn.SensorModel(outlier_fraction=args.outliers)
-    result = {
-        "frames": args.frames,
-        "outliers": args.outliers,
-        "stride": cfg.stride,
-        "patch_radius_m": cfg.fit.patch_radius_m,
-        "source": "synthetic D405-like frames (backend.perception.synthetic)",
-        "paper": PAPER,
-        "surfaces": {
-            s: _sequence(s, args.frames, sensor, cfg, args.seed + i) for i, s in enumerate(SURFACES)
-        },
-    }
-    print("\n".join(report(result)))
+        p.error(f"--frames must be at least 2 (a frame-to-frame change needs two), got {args.frames}")
+    if not 0.0 <= args.press_mm <= 20.0:
+        p.error(f"--press-mm must be in [0, 20] mm, got {args.press_mm}")
+    try:
+        res = run(args)
+    except c.ExperimentError as exc:
+        return c.fail(exc)
+    code = report(res)
     if args.plots:
-        _plots(result, args.plots)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:]))
+        plot(res, args.plots)
+    c.write_json(args.json, res)
+    return code
