@@ -9,6 +9,7 @@ Expected reply data entries (absent entries are reported on screen, never guesse
                "sweep_range_deg": {"min": -120.0, "max": 120.0, "value": 30.0},
                "sweep_step_deg":  {"min": 0.2, "max": 10.0, "value": 1.0}}
     "roi": {"apex_row_px": ..., "apex_col_px": ..., "r_min_px": ..., "r_max_px": ..., "half_angle_rad": ...}
+    "roi_error": "why the newest B-mode frame's fan describes no ROI"   (instead of "roi")
 """
 
 from __future__ import annotations
@@ -98,6 +99,8 @@ class BackendInfo:
                 roi, problem = FanRoi.from_json(data["roi"]), ""
             except RoiError as exc:
                 problem = f"the backend's ROI cannot be drawn: {exc}"
+        elif "roi_error" in data:
+            problem = f"the backend cannot place its scoring ROI: {data['roi_error']}"
         with self._lock:
             changed = limits != self._limits
             self._limits = limits

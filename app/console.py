@@ -161,6 +161,12 @@ class Console:
             dark_mode=True, control_width="large", show_logo=False, show_share_button=False
         )
         server.gui.set_panel_label("omnitilt · operator console")
+        # Plain lighting: viser's two directional lights without shadows and no environment map. The
+        # view is technical (arm, points, arrows); in a browser without a GPU (software WebGL, as on a
+        # supervisor's laptop or a virtual machine) the default environment map stalls the page for
+        # over ten seconds when it loads and the shadow passes multiply the cost of every frame.
+        server.scene.configure_environment_map(None)
+        server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         server.initial_camera.position = (1.05, -0.7, 0.55)
         server.initial_camera.look_at = (0.5, 0.0, 0.15)
         self.scene = SceneView(

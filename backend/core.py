@@ -562,7 +562,7 @@ class BackendCore:
         watched = self.cfg.safety.stream_kinds
         return SafetyInputs(
             t=now_s,
-            force_n=float(np.linalg.norm(state.wrench_p[:3])),
+            force_n=math.hypot(*state.wrench_p[:3].tolist()),
             q=state.q,
             T_b_p=state.T_b_p,
             tilt_target_rad=self.workflow.target_tilt_rad,
@@ -650,6 +650,12 @@ class BackendCore:
         """The newest robot state (None before the first)."""
         with self._lock:
             return self._robot
+
+    @property
+    def bmode_frame(self) -> BmodeFrame | None:
+        """The newest B-mode frame (None before the first)."""
+        with self._lock:
+            return self._bmode
 
     @property
     def surface_in_use(self) -> tuple[np.ndarray, float] | None:

@@ -27,6 +27,7 @@ import numpy as np
 
 from backend.control import ControlOutput, ControlTarget, RobotModel, TwistMapper, rate_limit
 from backend.control.geometry import rotation_angle
+from backend.control.vectors import all_finite, all_set
 
 ACTIONS = ("none", "hold", "stop", "retract")
 STREAM_KINDS = ("camera", "robot", "bmode")
@@ -230,6 +231,15 @@ class SafetySupervisor:
         self._dq_max = np.asarray(cfg.dq_max_rad_s, dtype=np.float64)
         self._ws_lo = np.asarray(cfg.workspace_min_b_m, dtype=np.float64)
         self._ws_hi = np.asarray(cfg.workspace_max_b_m, dtype=np.float64)
+        # inside these, no joint or workspace limit is within its slow zone
+        self._q_clear_lo = model.q_min + cfg.joint_slow_zone_rad
+        self._q_clear_hi = model.q_max - cfg.joint_slow_zone_rad
+        self._p_clear = [
+            (lo + cfg.workspace_slow_zone_m, hi - cfg.workspace_slow_zone_m)
+            for lo, hi in zip(self._ws_lo.tolist(), self._ws_hi.tolist(), strict=True)
+        ]
+        self._streams = [(n, k, cfg.stale_limit_s(k)) for n, k in cfg.stream_kinds.items()]
+        self._stream_names = frozenset(cfg.stream_kinds)
         self.mapper = TwistMapper(
             q_min=model.q_min,
             q_max=model.q_max,
@@ -330,10 +340,10 @@ class SafetySupervisor:
         if reasons or self._latched:
             return self._stop(reasons)
 
-        unknown = sorted(set(inputs.stream_age_s) - set(cfg.stream_kinds))
+        unknown = inputs.stream_age_s.keys() - self._stream_names
         if unknown:
             raise SafetyConfigError(
-                f"streams {unknown} are not in SafetyConfig.stream_kinds {sorted(cfg.stream_kinds)}"
+                f"streams {sorted(unknown)} are not in SafetyConfig.stream_kinds {sorted(cfg.stream_kinds)}"
             )
         q = np.asarray(inputs.q, dtype=np.float64)
         T_b_p = np.asarray(inputs.T_b_p, dtype=np.float64)
@@ -381,7 +391,7 @@ class SafetySupervisor:
         if refuse is not None:
             reasons.append(refuse)
 
-        J = self.model.jacobian(q)
+        _, J = self.model.kinematics(q)  # the controller's pass at this q (no recomputation)
         if stale or refuse is not None:
             action = "hold"
             v_f = float(proposed.v_force_mps) if robot_fresh else 0.0
@@ -399,37 +409,38 @@ class SafetySupervisor:
 
     # ------------------------------------------------------------------------------------------------
     def _nonfinite(self, inputs: SafetyInputs, proposed: ControlOutput) -> list[str]:
+        q = np.asarray(inputs.q, dtype=np.float64)
+        T = np.asarray(inputs.T_b_p, dtype=np.float64)
+        dq = np.asarray(proposed.dq, dtype=np.float64)
+        if q.shape != (7,) or T.shape != (4, 4) or dq.shape != (7,):
+            raise SafetyConfigError(
+                f"q must be (7,), T_b_p (4, 4) and proposed dq (7,), got {q.shape}, {T.shape}, {dq.shape}"
+            )
         bad = []
         if not inputs.values_finite:
             bad.append("decoded data")
-        checks = {
-            "contact force": inputs.force_n,
-            "joint positions": inputs.q,
-            "probe pose": inputs.T_b_p,
-            "joint velocity command": proposed.dq,
-            "tip velocity command": proposed.twist_b,
-            "force regulation": proposed.v_force_mps,
-        }
-        for name, value in checks.items():
-            arr = np.asarray(value, dtype=np.float64)
-            if not np.isfinite(arr).all():
-                bad.append(name)
-        q = np.asarray(inputs.q)
-        T = np.asarray(inputs.T_b_p)
-        if q.shape != (7,) or T.shape != (4, 4) or np.asarray(proposed.dq).shape != (7,):
-            raise SafetyConfigError(
-                f"q must be (7,), T_b_p (4, 4) and proposed dq (7,), got {q.shape}, {T.shape}, "
-                f"{np.asarray(proposed.dq).shape}"
-            )
+        if not math.isfinite(inputs.force_n):
+            bad.append("contact force")
+        if not all_finite(q):
+            bad.append("joint positions")
+        if not all_finite(T):
+            bad.append("probe pose")
+        if not all_finite(dq):
+            bad.append("joint velocity command")
+        if not all_finite(np.asarray(proposed.twist_b, dtype=np.float64)):
+            bad.append("tip velocity command")
+        if not math.isfinite(proposed.v_force_mps):
+            bad.append("force regulation")
         return bad
 
     def _stale(self, inputs: SafetyInputs, target: ControlTarget) -> list[tuple[str, str, float]]:
         if target.mode == "stop":
             return []
         out = []
-        for name, kind in self.cfg.stream_kinds.items():
-            age = float(inputs.stream_age_s.get(name, math.inf))
-            if age <= self.cfg.stale_limit_s(kind):
+        ages = inputs.stream_age_s
+        for name, kind, limit in self._streams:
+            age = float(ages.get(name, math.inf))
+            if age <= limit:
                 continue
             if target.mode == "retract" and kind != "robot":
                 continue
@@ -509,12 +520,8 @@ class SafetySupervisor:
         """Slow dq (whole vector) near joint and workspace limits; report a stop where motion is blocked."""
         cfg = self.cfg
         p = T_b_p[:3, 3]
-        zone_j, zone_w = cfg.joint_slow_zone_rad, cfg.workspace_slow_zone_m
-        if (
-            float(np.min(q - self.model.q_min)) > zone_j
-            and float(np.min(self.model.q_max - q)) > zone_j
-            and float(np.min(p - self._ws_lo)) > zone_w
-            and float(np.min(self._ws_hi - p)) > zone_w
+        if all_set((q > self._q_clear_lo) & (q < self._q_clear_hi)) and all(
+            lo < x < hi for x, (lo, hi) in zip(p.tolist(), self._p_clear, strict=True)
         ):
             return dq, False  # far from every limit: nothing to slow or stop
         scale = 1.0

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from backend.console_info import console_entries
 from backend.core import BackendCore
 from backend.recorder import Recorder, RecorderError
 from bus import keys
@@ -37,6 +38,40 @@ log = logging.getLogger("omnitilt.backend")
 
 STATUS_HZ = 20.0
 STATS_WINDOW = 4000
+SPIN_MARGIN_S = 1e-4  # the control loop spins (instead of sleeping) this long before each deadline
+MAX_LAG_PERIODS = 10  # further behind than this, the control loop drops the missed periods
+CONTROL_RT_PRIORITY = 50  # SCHED_FIFO priority of the control loop thread (kernel IRQ threads run at 50)
+
+
+MIN_YIELD_S = 5e-5  # a real-time loop sleeps at least this long every period, even when late
+
+
+def _sleep_until(deadline: float, clock: Any, spin_s: float = SPIN_MARGIN_S) -> None:
+    """Return at ``deadline`` (s on ``clock``): sleep until ``spin_s`` before it, spin the rest."""
+    rest = deadline - clock() - spin_s
+    if rest > 0.0:
+        time.sleep(rest)
+    while clock() < deadline:
+        pass
+
+
+def _yield_until(deadline: float, clock: Any) -> None:
+    """Sleep until ``deadline`` (s on ``clock``) and at least ``MIN_YIELD_S``: a real-time thread that is
+    late must still give the core (and the interpreter lock) away once a period, or it would starve the
+    perception and bus threads it depends on."""
+    time.sleep(max(deadline - clock(), MIN_YIELD_S))
+
+
+def _realtime(priority: int) -> int:
+    """Ask for SCHED_FIFO at ``priority`` (1–99) for the calling thread; the priority granted (0: none)."""
+    if not 1 <= priority <= 99:
+        raise ValueError(f"real-time priority {priority} is outside 1–99")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # no permission (CAP_SYS_NICE) or no SCHED_FIFO on this OS
+        log.warning("control loop runs at normal priority: SCHED_FIFO %d refused (%s)", priority, exc)
+        return 0
+    return priority
 
 
 class LoopStats:
@@ -48,6 +83,7 @@ class LoopStats:
         self.latencies: collections.deque[float] = collections.deque(maxlen=window)
         self.work: collections.deque[float] = collections.deque(maxlen=window)
         self.overruns = 0
+        self.rt_priority = 0  # SCHED_FIFO priority of the loop thread (0: normal scheduling)
 
     def add(self, period_s: float, work_s: float, latency_s: float | None) -> None:
         self.periods.append(period_s)
@@ -58,7 +94,8 @@ class LoopStats:
             self.overruns += 1
 
     def summary(self) -> dict[str, float]:
-        """rate_hz, period_p50_s, period_p99_s, jitter_p99_s, work_p50_s, work_p99_s, latency_s, overruns."""
+        """rate_hz, period_p50_s, period_p99_s, period_max_s, jitter_p99_s, work_p50_s, work_p99_s,
+        overruns, rt_priority; latency_s and latency_p99_s once a command had a camera stamp."""
         if not self.periods:
             return {}
         p = np.fromiter(self.periods, float)
@@ -72,6 +109,7 @@ class LoopStats:
             "work_p50_s": float(np.percentile(w, 50)),
             "work_p99_s": float(np.percentile(w, 99)),
             "overruns": float(self.overruns),
+            "rt_priority": float(self.rt_priority),
         }
         if self.latencies:
             lat = np.fromiter(self.latencies, float)
@@ -124,6 +162,8 @@ class BackendService:
             data = to_dict(self.core.status(now))
             data["dropped"] = dict(self.bus.dropped)
             data["recording"] = self.recorder.info()
+            bmode = self.core.bmode_frame
+            data.update(console_entries(self.core.cfg, None if bmode is None else bmode.fan))
             return CommandReply(name="status", accepted=True, state=str(data.get("state", "")), data=data)
         if cmd.name in ("record_start", "record_stop"):
             try:
@@ -184,27 +224,42 @@ class BackendService:
             self._threads.append(t)
 
     # control loop ------------------------------------------------------------------------------
-    def run(self, stop: threading.Event) -> None:
-        """Fixed-rate control loop in the calling thread until ``stop`` is set, then a final zero command."""
+    def run(self, stop: threading.Event, *, rt_priority: int | None = CONTROL_RT_PRIORITY) -> None:
+        """Fixed-rate control loop in the calling thread until ``stop`` is set, then a final zero command.
+
+        Pacing: each period ends at a deadline on the monotonic clock; the loop sleeps until
+        ``SPIN_MARGIN_S`` before it and spins the rest (a timer wake-up lands tens of µs late), and a loop
+        more than ``MAX_LAG_PERIODS`` behind (a stalled machine) restarts its deadlines from now instead
+        of running the missed periods back to back. With ``rt_priority`` the calling thread asks for
+        real-time scheduling (SCHED_FIFO at that priority, 1–99) so that the rest of the machine cannot
+        delay its wake-ups; a real-time thread wakes on time (no timer slack), so it does not spin (a
+        spin holds the GIL that perception needs), and it sleeps at least ``MIN_YIELD_S`` every period
+        even when late, so it can never monopolise a core. Where real-time scheduling is not permitted the loop
+        says so in the log and in the loop statistics (``rt_priority`` 0), runs at normal priority and
+        spins.
+        """
+        self.stats.rt_priority = _realtime(rt_priority) if rt_priority is not None else 0
         period = self.period
-        next_t = time.monotonic()
-        last = next_t
+        clock = time.perf_counter
+        core, publish, stats = self.core, self.bus.publish, self.stats
+        next_t = last = clock()
         while not stop.is_set():
-            now_m = time.monotonic()
-            t0 = time.perf_counter()
+            start = clock()
             now = time.time()
-            cmd = self.core.control_step(now)
-            self.bus.publish(keys.ROBOT_COMMAND, cmd)
-            work = time.perf_counter() - t0
-            latency = now - cmd.source_stamp_s if cmd.source_stamp_s > 0 else None
-            self.stats.add(now_m - last, work, latency)
-            last = now_m
+            cmd = core.control_step(now)
+            publish(keys.ROBOT_COMMAND, cmd)
+            done = clock()
+            stats.add(
+                start - last, done - start, now - cmd.source_stamp_s if cmd.source_stamp_s > 0 else None
+            )
+            last = start
             next_t += period
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -10 * period:  # fell far behind (machine stalled): do not try to catch up
-                next_t = time.monotonic()
+            if done - next_t > MAX_LAG_PERIODS * period:
+                next_t = done  # fell far behind (machine stalled): do not try to catch up
+            if self.stats.rt_priority:
+                _yield_until(next_t, clock)
+            else:
+                _sleep_until(next_t, clock)
         self._stop.set()
         final = self.core.control_step(time.time())
         self.bus.publish(
@@ -223,6 +278,12 @@ def main(argv: list[str]) -> int:
         "--set", action="append", default=[], metavar="KEY=VALUE", help="configuration override"
     )
     parser.add_argument("--control-hz", type=float, default=1000.0, help="control loop rate (Hz)")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=CONTROL_RT_PRIORITY,
+        help="SCHED_FIFO priority of the control loop (1-99; 0 = normal scheduling)",
+    )
     parser.add_argument("--record-dir", default="runs", help="where record_start writes recordings")
     parser.add_argument("--presets-dir", default=None, help="where view presets are saved")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -234,6 +295,8 @@ def main(argv: list[str]) -> int:
 
     try:
         cfg = load_config(args.config, args.set)
+        if not 0 <= args.rt_priority <= 99:
+            raise ValueError(f"--rt-priority must be 0 (normal scheduling) or 1-99, got {args.rt_priority}")
     except ValueError as exc:
         print(f"omnitilt backend: {exc}", file=sys.stderr)
         return 2
@@ -246,7 +309,7 @@ def main(argv: list[str]) -> int:
         service.start_workers()
         announce_ready("backend", f"control {args.control_hz:.0f} Hz on {bus.prefix}/robot/command")
         try:
-            service.run(stop)
+            service.run(stop, rt_priority=args.rt_priority or None)
         finally:
             bus.close()
     return 0

@@ -494,7 +494,7 @@ CHROMIUM_ARGS = [
     "--no-first-run",
 ]
 VIEWPORT = {"width": 1280, "height": 800}
-UI_TIMEOUT_MS = 240_000  # software rendering on a shared two-core machine is slow; nothing here is timed
+UI_TIMEOUT_MS = 90_000  # software rendering on a shared two-core machine is slow; nothing here is timed
 
 
 def launch_chromium(playwright: Any) -> Any:
@@ -511,14 +511,10 @@ def open_console(browser: Any, url: str) -> Any:
     return page
 
 
-def dismiss_notifications(page: Any) -> None:
-    """Close the notifications (the browser's software-WebGL warning) before a screenshot."""
-    close = page.locator(".mantine-Notification-closeButton")
-    for _ in range(10):
-        if close.count() == 0:
-            return
-        close.first.click()
-        time.sleep(0.3)
+def hide_notifications(page: Any) -> None:
+    """Hide the notifications (command replies, the browser's software-WebGL warning) before a
+    screenshot; the reply line under the controls still shows the newest reply."""
+    page.add_style_tag(content=".mantine-Notification-root { display: none !important; }")
 
 
 def scroll_to_top(page: Any) -> None:
@@ -554,6 +550,45 @@ def wait_until(predicate: Any, timeout_s: float, what: str, explain: Any = None)
         time.sleep(0.1)
     detail = f": {explain()}" if explain is not None else ""
     raise AssertionError(f"{what} did not happen within {timeout_s:.0f} s{detail}")
+
+
+def roi_outline_pixels(page: Any) -> int:
+    """How many pixels of the B-mode picture on the page are the ROI outline's orange (0 without a picture)."""
+    return int(
+        page.evaluate(
+            """() => {
+                const img = [...document.querySelectorAll('img')].find(i => i.naturalWidth >= 300);
+                if (!img) return 0;
+                const c = document.createElement('canvas');
+                c.width = img.naturalWidth; c.height = img.naturalHeight;
+                const ctx = c.getContext('2d'); ctx.drawImage(img, 0, 0);
+                const d = ctx.getImageData(0, 0, c.width, c.height).data;
+                let n = 0;
+                for (let i = 0; i < d.length; i += 4)
+                    if (d[i] > 200 && d[i+1] > 100 && d[i+1] < 180 && d[i+2] < 60) n++;
+                return n;
+            }"""
+        )
+    )
+
+
+def bmode_digest(page: Any) -> str:
+    """A digest of the pixels of the B-mode picture on the page ("" when there is none)."""
+    return str(
+        page.evaluate(
+            """() => {
+                const img = [...document.querySelectorAll('img')].find(i => i.naturalWidth >= 300);
+                if (!img) return '';
+                const c = document.createElement('canvas');
+                c.width = img.naturalWidth; c.height = img.naturalHeight;
+                const ctx = c.getContext('2d'); ctx.drawImage(img, 0, 0);
+                const d = ctx.getImageData(0, 0, c.width, c.height).data;
+                let h = 0;
+                for (let i = 0; i < d.length; i += 97) h = (h * 31 + d[i]) >>> 0;
+                return String(h);
+            }"""
+        )
+    )
 
 
 def scene_canvas(page: Any) -> Any:

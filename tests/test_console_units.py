@@ -318,6 +318,8 @@ def test_roi_and_bounds_from_the_backend() -> None:
     info.update({"limits": {"force_setpoint_n": {"min": 5.0, "max": 1.0}}, "roi": {"r_min_px": 1}})
     assert info.bounds("force_setpoint_n") is None, "an inverted range is not a bound"
     assert "cannot be drawn" in info.roi_problem
+    info.update({"roi_error": "fan needs max_radius_px > 0"})
+    assert info.roi is None and "max_radius_px > 0" in info.roi_problem
 
 
 def test_plot_range_ignores_gaps() -> None:

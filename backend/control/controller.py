@@ -19,20 +19,23 @@ from backend.control.config import ControlConfig
 from backend.control.errors import ControlConfigError, ControlInputError
 from backend.control.force import ForceLaw
 from backend.control.geometry import (
+    Vec3,
     desired_axis,
-    direct_axis_unit,
-    norm,
-    project_orthogonal,
-    tilt_angles_unit,
+    direct_axis3,
+    project_orthogonal3,
+    tilt_angles3,
     unit,
+    unit3,
 )
 from backend.control.mapping import TwistMapper, rate_limit, saturate_twist, scale_into_bounds
 from backend.control.model import RobotModel
-from backend.control.orientation import orientation_law
+from backend.control.orientation import orientation_law3
+from backend.control.vectors import all_finite, any_set
 
 MODES = ("stop", "hold", "approach", "track", "retract")
 
 _NAN3 = np.full(3, math.nan)
+_NAN3_F = (math.nan, math.nan, math.nan)
 
 
 class RobotStateLike(Protocol):
@@ -164,8 +167,8 @@ class Controller:
         self._t_prev: float | None = None
         self._dq_prev = np.zeros(7)
         self._mode: str | None = None
-        self._a_hold = _NAN3
-        self._x_hold = _NAN3
+        self._a_hold: Vec3 = _NAN3_F  # probe z and x held at mode entry, Python floats
+        self._x_hold: Vec3 = _NAN3_F
         self._approach_contact = False
         self.force_law.reset()
 
@@ -228,54 +231,64 @@ class Controller:
                 f"state q must be (7,) and wrench_p (6,), got {q.shape} and {wrench.shape}"
             )
         force = float(wrench[2])
-        if not (np.isfinite(q).all() and math.isfinite(force)):
+        if not (math.isfinite(force) and all_finite(q)):
             self._dq_prev = np.zeros(7)
             return self._nonfinite(_NAN3, _NAN3, force)
-        T_b_p, J = self.model.kinematics(q)
-        a_cur = T_b_p[:3, 2].copy()
-        x_cur = T_b_p[:3, 0].copy()
-        normal = None
+        T_b_p, J = self.model.kinematics(q)  # the supervisor reuses this pass (same q, same step)
+        # the 3-vector arithmetic below runs on Python floats: on single vectors that is several times
+        # cheaper than numpy calls, and the numbers are the same to rounding
+        a = T_b_p[:3, 2].tolist()  # probe z (approach) in {b}
+        x = T_b_p[:3, 0].tolist()  # probe x in {b}
+        normal: tuple[float, float, float] | None = None
         if normal_b is not None:
             nb = np.asarray(normal_b, dtype=np.float64)
             if nb.shape != (3,):
                 raise ControlInputError(f"normal_b must have shape (3,), got {nb.shape}")
-            if not np.isfinite(nb).all():
+            nl = nb.tolist()
+            if not all(map(math.isfinite, nl)):
                 self._dq_prev = np.zeros(7)
-                return self._nonfinite(a_cur, x_cur, force)
-            normal = unit(nb, "normal_b")
+                return self._nonfinite(np.array(a), np.array(x), force)
+            normal = unit3(nl, "normal_b")
+            m = (-normal[0], -normal[1], -normal[2])  # the approach direction of normal positioning
 
         mode = target.mode
         if mode != self._mode:
-            self._a_hold = a_cur
-            self._x_hold = x_cur
+            self._a_hold = a
+            self._x_hold = x
             self._approach_contact = False
             self.force_law.reset()
             self._mode = mode
         contact = force > cfg.contact_threshold_n
 
-        a_des, x_des = _NAN3, _NAN3
-        omega = np.zeros(3)
+        a_des: Vec3 = _NAN3_F
+        x_des: Vec3 = _NAN3_F
+        w0 = w1 = w2 = 0.0
+        v0 = v1 = v2 = 0.0
         v_f = 0.0
         f_set = math.nan
-        v = np.zeros(3)
         if mode != "stop":
-            x_ref = unit(target.x_axis_b, "x_axis_b") if target.x_axis_b is not None else self._x_hold
+            x_ref: Vec3
+            if target.x_axis_b is not None:
+                x_ref = unit3(np.asarray(target.x_axis_b, dtype=np.float64).tolist(), "x_axis_b")
+            else:
+                x_ref = self._x_hold
             if mode == "track" and normal is not None:
                 if target.R_n_a is not None:
-                    a_des = desired_axis(target.R_n_a, normal)
+                    a_des = desired_axis(target.R_n_a, np.array(normal)).tolist()
                 else:
-                    a_des = direct_axis_unit(-normal, x_ref, target.tilt_rad, target.inplane_rad)
-                self._a_hold = a_cur
+                    a_des = direct_axis3(m, x_ref, target.tilt_rad, target.inplane_rad)
+                self._a_hold = a
             else:
                 a_des = self._a_hold
-            x_des = project_orthogonal(x_ref, a_des, "held probe x axis")
-            omega = orientation_law(a_cur, a_des, x_cur, x_des, cfg.k_orient_per_s, cfg.k_axial_per_s)
-            nw = norm(omega)
+            x_des = project_orthogonal3(x_ref, a_des, "held probe x axis")
+            w0, w1, w2 = orientation_law3(a, a_des, x, x_des, cfg.k_orient_per_s, cfg.k_axial_per_s)
+            nw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
             if nw > cfg.w_orient_max_rad_s:
-                omega *= cfg.w_orient_max_rad_s / nw
+                k = cfg.w_orient_max_rad_s / nw
+                w0, w1, w2 = w0 * k, w1 * k, w2 * k
 
             if mode == "retract":
-                v = -cfg.retract_speed_mps * a_cur
+                speed = -cfg.retract_speed_mps
             else:
                 regulate = mode == "track" or (mode == "hold" and contact)
                 if mode == "approach":
@@ -287,17 +300,21 @@ class Controller:
                 else:
                     self.force_law.reset()
                 if mode == "approach" and not regulate:
-                    v = min(target.approach_speed_mps, cfg.approach_speed_max_mps) * a_cur
+                    speed = min(target.approach_speed_mps, cfg.approach_speed_max_mps)
                 else:
-                    v = v_f * a_cur
-                if target.teleop and teleop_v_b is not None:
-                    v = v + self._teleop(teleop_v_b, a_cur)
+                    speed = v_f
+            v0, v1, v2 = speed * a[0], speed * a[1], speed * a[2]
+            if mode != "retract" and target.teleop and teleop_v_b is not None:
+                t0, t1, t2 = self._teleop(teleop_v_b, a)
+                v0, v1, v2 = v0 + t0, v1 + t1, v2 + t2
 
-        twist, s_twist = saturate_twist(np.concatenate([v, omega]), cfg.v_max_mps, cfg.w_max_rad_s)
+        twist, s_twist = saturate_twist(np.array((v0, v1, v2, w0, w1, w2)), cfg.v_max_mps, cfg.w_max_rad_s)
         mapped = self.mapper.solve(q, J, twist)
         dq, s_rate = rate_limit(mapped.dq, self._dq_prev, self._ddq_max, dt)
-        dq, s_bound = scale_into_bounds(dq, mapped.lo, mapped.hi)
-        if mode == "stop" or not np.isfinite(dq).all():
+        s_bound = 1.0
+        if s_rate < 1.0:  # the rate-limited command lies between the last one and mapped.dq (in bounds)
+            dq, s_bound = scale_into_bounds(dq, mapped.lo, mapped.hi)
+        if mode == "stop" or not all_finite(dq):
             # stop commands rest; a non-finite command is turned into a stop by the supervisor
             self._dq_prev = np.zeros(7)
         else:
@@ -305,18 +322,18 @@ class Controller:
         if mode == "stop":
             dq = np.zeros(7)
         saturated = (
-            s_twist < 1.0 or mapped.scale < 1.0 or bool(mapped.locked.any()) or s_rate < 1.0 or s_bound < 1.0
+            s_twist < 1.0 or mapped.scale < 1.0 or any_set(mapped.locked) or s_rate < 1.0 or s_bound < 1.0
         )
         if normal is not None:
-            tilt, inplane = tilt_angles_unit(a_cur, -normal, x_cur)
+            tilt, inplane = tilt_angles3(a, m, x)
         else:
             tilt, inplane = math.nan, math.nan
         return ControlOutput(
             dq=dq,
             twist_b=twist,
-            a_cur=a_cur,
+            a_cur=np.array(a),
             a_des=np.array(a_des),
-            x_cur=x_cur,
+            x_cur=np.array(x),
             x_des=np.array(x_des),
             tilt_rad=tilt,
             inplane_rad=inplane,
@@ -329,15 +346,16 @@ class Controller:
             sigma_min=mapped.sigma_min,
         )
 
-    def _teleop(self, teleop_v_b: np.ndarray, a_cur: np.ndarray) -> np.ndarray:
+    def _teleop(self, teleop_v_b: np.ndarray, a: Vec3) -> tuple[float, float, float]:
+        """The lateral teleop velocity (3,) m/s in {b}, orthogonal to the probe axis ``a``, bounded."""
         tv = np.asarray(teleop_v_b, dtype=np.float64)
         if tv.shape != (3,):
             raise ControlInputError(f"teleop_v_b must have shape (3,), got {tv.shape}")
-        if not np.isfinite(tv).all():
-            return np.full(3, math.nan)
-        lateral = np.array([tv[0], tv[1], 0.0])
-        lateral -= float(lateral @ a_cur) * a_cur
-        n = norm(lateral)
-        if n > self.cfg.teleop_v_max_mps:
-            lateral *= self.cfg.teleop_v_max_mps / n
-        return lateral
+        vx, vy, vz = tv.tolist()
+        if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+            return _NAN3_F
+        d = vx * a[0] + vy * a[1]
+        lx, ly, lz = vx - d * a[0], vy - d * a[1], -d * a[2]
+        n = math.sqrt(lx * lx + ly * ly + lz * lz)
+        s = self.cfg.teleop_v_max_mps / n if n > self.cfg.teleop_v_max_mps else 1.0
+        return (lx * s, ly * s, lz * s)

@@ -9,6 +9,7 @@ approach vector ``a``; the in-plane angle is the rotation about the probe y axis
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -16,23 +17,42 @@ from backend.control.errors import ControlInputError
 
 _PARALLEL_EPS = 1e-9
 
+Vec3 = Sequence[float]
+"""A 3-vector as Python floats (``ndarray.tolist()`` or a tuple), for the per-step arithmetic."""
+
 
 def unit(v: np.ndarray, name: str = "vector") -> np.ndarray:
     """``v`` (3,) scaled to unit length; raises when it is not a finite, non-zero 3-vector."""
     arr = np.asarray(v, dtype=np.float64)
     if arr.shape != (3,):
         raise ControlInputError(f"{name} must have shape (3,), got {arr.shape}")
-    n = math.sqrt(float(arr @ arr))
+    return np.array(unit3(arr.tolist(), name))
+
+
+def unit3(v: Vec3, name: str = "vector") -> tuple[float, float, float]:
+    """:func:`unit` for a 3-vector of Python floats."""
+    x, y, z = v
+    n = math.sqrt(x * x + y * y + z * z)
     if not (math.isfinite(n) and n > 1e-12):
-        raise ControlInputError(f"{name} must be finite and non-zero, got {arr.tolist()}")
-    return arr / n
+        raise ControlInputError(f"{name} must be finite and non-zero, got {list(v)}")
+    return (x / n, y / n, z / n)
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a × b for (3,) vectors (faster than ``np.cross`` on single vectors)."""
-    a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-    b0, b1, b2 = float(b[0]), float(b[1]), float(b[2])
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    return np.array(cross3(a.tolist(), b.tolist()))
+
+
+def cross3(a: Vec3, b: Vec3) -> tuple[float, float, float]:
+    """a × b for 3-vectors given as Python floats (lists or tuples): no numpy call at all."""
+    a0, a1, a2 = a
+    b0, b1, b2 = b
+    return (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+
+
+def dot3(a: Vec3, b: Vec3) -> float:
+    """a · b for 3-vectors given as Python floats (lists or tuples)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def norm(v: np.ndarray) -> float:
@@ -64,14 +84,19 @@ def project_orthogonal(x: np.ndarray, axis: np.ndarray, name: str = "axis") -> n
 
     Raises when ``x`` is (nearly) parallel to ``axis``: the projection then has no direction.
     """
-    p = x - float(x @ axis) * axis
-    n = norm(p)
+    return np.array(project_orthogonal3(x.tolist(), axis.tolist(), name))
+
+
+def project_orthogonal3(x: Vec3, axis: Vec3, name: str = "axis") -> tuple[float, float, float]:
+    """:func:`project_orthogonal` for 3-vectors of Python floats."""
+    d = dot3(x, axis)
+    p0, p1, p2 = x[0] - d * axis[0], x[1] - d * axis[1], x[2] - d * axis[2]
+    n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
     if n < 1e-6:
         raise ControlInputError(
-            f"{name} {np.asarray(x).tolist()} is parallel to {np.asarray(axis).tolist()}; "
-            "it must have a component orthogonal to it"
+            f"{name} {list(x)} is parallel to {list(axis)}; it must have a component orthogonal to it"
         )
-    return p / n
+    return (p0 / n, p1 / n, p2 / n)
 
 
 def relative_rotation(n_s: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -117,17 +142,23 @@ def direct_axis(n_s: np.ndarray, x_axis: np.ndarray, tilt_rad: float, inplane_ra
     ``tilt_rad`` and then about the resulting probe y axis (a × u) by ``inplane_rad``. In the frame
     (u, y0 = -n_s × u, -n_s) this is a = [sin φ, -cos φ sin θ, cos φ cos θ] for tilt θ and in-plane φ.
     """
-    m = -unit(n_s, "n_s")
-    return direct_axis_unit(m, unit(x_axis, "x_axis"), tilt_rad, inplane_rad)
+    m = (-unit(n_s, "n_s")).tolist()
+    return np.array(direct_axis3(m, unit(x_axis, "x_axis").tolist(), tilt_rad, inplane_rad))
 
 
-def direct_axis_unit(m: np.ndarray, x_axis: np.ndarray, tilt_rad: float, inplane_rad: float) -> np.ndarray:
-    """:func:`direct_axis` for an already unit m = -n_s (3,) and unit ``x_axis`` (3,) (no input checks)."""
-    u = project_orthogonal(x_axis, m, "x_axis")
-    y0 = cross(m, u)
+def direct_axis3(m: Vec3, x_axis: Vec3, tilt_rad: float, inplane_rad: float) -> tuple[float, float, float]:
+    """:func:`direct_axis` for an already unit m = -n_s and unit ``x_axis``, 3-vectors of Python floats
+    (no input checks)."""
+    u = project_orthogonal3(x_axis, m, "x_axis")
+    y0 = cross3(m, u)
     ct, st = math.cos(tilt_rad), math.sin(tilt_rad)
     cp, sp = math.cos(inplane_rad), math.sin(inplane_rad)
-    return sp * u - cp * st * y0 + cp * ct * m
+    ky, km = cp * st, cp * ct
+    return (
+        sp * u[0] - ky * y0[0] + km * m[0],
+        sp * u[1] - ky * y0[1] + km * m[1],
+        sp * u[2] - ky * y0[2] + km * m[2],
+    )
 
 
 def tilt_angles(a: np.ndarray, n_s: np.ndarray, x_axis: np.ndarray) -> tuple[float, float]:
@@ -137,14 +168,15 @@ def tilt_angles(a: np.ndarray, n_s: np.ndarray, x_axis: np.ndarray) -> tuple[flo
     and a; inplane the signed angle about the probe y axis. Inverse of :func:`direct_axis`:
     tilt = atan2(-a·y0, a·m), inplane = atan2(a·u, hypot(a·y0, a·m)) with m = -n_s, y0 = m × u.
     """
-    return tilt_angles_unit(unit(a, "a"), -unit(n_s, "n_s"), unit(x_axis, "x_axis"))
+    return tilt_angles3(unit(a, "a").tolist(), (-unit(n_s, "n_s")).tolist(), unit(x_axis, "x_axis").tolist())
 
 
-def tilt_angles_unit(a: np.ndarray, m: np.ndarray, x_axis: np.ndarray) -> tuple[float, float]:
-    """:func:`tilt_angles` for already unit a, m = -n_s and x_axis, each (3,) (no input checks)."""
-    u = project_orthogonal(x_axis, m, "x_axis")
-    y0 = cross(m, u)
-    ay, az, ax = float(a @ y0), float(a @ m), float(a @ u)
+def tilt_angles3(a: Vec3, m: Vec3, x_axis: Vec3) -> tuple[float, float]:
+    """:func:`tilt_angles` for already unit a, m = -n_s and x_axis, 3-vectors of Python floats (no input
+    checks)."""
+    u = project_orthogonal3(x_axis, m, "x_axis")
+    y0 = cross3(m, u)
+    ay, az, ax = dot3(a, y0), dot3(a, m), dot3(a, u)
     return math.atan2(-ay, az), math.atan2(ax, math.hypot(ay, az))
 
 

@@ -9,7 +9,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import eigenpy  # Eigen's decompositions; installed with pinocchio, whose bindings it is
 import numpy as np
+
+from backend.control.vectors import all_set, any_set
 
 
 def adaptive_damping(sigma_min: float, threshold: float, damping_max: float) -> float:
@@ -23,19 +26,42 @@ def adaptive_damping(sigma_min: float, threshold: float, damping_max: float) -> 
     return damping_max * math.sqrt(1.0 - r * r)
 
 
-def _pinv_from_svd(U: np.ndarray, S: np.ndarray, Vt: np.ndarray, damping: float) -> np.ndarray:
-    inv = S / (S * S + damping * damping) if damping > 0.0 else 1.0 / S
-    return (Vt.T * inv) @ U.T
+def damped_solve(
+    J: np.ndarray, x: np.ndarray, threshold: float, damping_max: float
+) -> tuple[np.ndarray, float, float, float]:
+    """J† x with the adaptive damping at J's smallest singular value, for J (m, n) and x (m,).
+
+    Returns (J† x (n,), σ_min, λ, manipulability Πσ) with λ = ``adaptive_damping(σ_min, threshold,
+    damping_max)`` and J† = Jᵀ (J Jᵀ + λ² I)⁻¹ = (Jᵀ J + λ² I)⁻¹ Jᵀ, from one symmetric eigen-decomposition
+    of the smaller Gram matrix (J Jᵀ for the 6 × 7 arm; its eigenvalues are the σ², its eigenvectors the
+    left singular vectors). That is several times cheaper than an SVD and gives the same J† x to
+    rounding; σ_min = √(max(λ_min(J Jᵀ), 0)) is exact to about √ε·σ_max ≈ 1e-8 (so it reads ~1e-8 rather
+    than ~1e-16 at an exact singularity, where the damping is at its maximum either way).
+    """
+    wide = J.shape[1] >= J.shape[0]
+    es = eigenpy.SelfAdjointEigenSolver(J @ J.T if wide else J.T @ J)
+    w = es.eigenvalues()  # ascending; a view into ``es`` (used only while ``es`` lives, in this call)
+    V = es.eigenvectors()
+    ws = w.tolist()
+    sigma_min = math.sqrt(max(ws[0], 0.0))
+    lam = adaptive_damping(sigma_min, threshold, damping_max)
+    d = w + lam * lam if lam > 0.0 else w
+    y = J.T @ (V @ ((x @ V) / d)) if wide else V @ (((J.T @ x) @ V) / d)
+    return y, sigma_min, lam, math.sqrt(max(math.prod(ws), 0.0))
 
 
 def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
     """Damped least-squares inverse J† = Jᵀ (J Jᵀ + λ² I)⁻¹, (n, m) for J (m, n), λ = ``damping`` ≥ 0.
 
     With λ > 0 every gain σ/(σ² + λ²) is at most 1/(2λ), so ‖J† ξ‖ ≤ ‖ξ‖ / (2λ) even at a singularity.
-    λ = 0 is the Moore–Penrose pseudo-inverse of a full-row-rank J.
+    λ = 0 is the Moore–Penrose pseudo-inverse of a full-rank J.
     """
-    U, S, Vt = np.linalg.svd(np.asarray(J, dtype=np.float64), full_matrices=False)
-    return _pinv_from_svd(U, S, Vt, float(damping))
+    JJ = np.asarray(J, dtype=np.float64)
+    wide = JJ.shape[1] >= JJ.shape[0]
+    es = eigenpy.SelfAdjointEigenSolver(JJ @ JJ.T if wide else JJ.T @ JJ)
+    V = es.eigenvectors()
+    G = (V / (es.eigenvalues() + float(damping) ** 2)) @ V.T
+    return JJ.T @ G if wide else G @ JJ.T
 
 
 def saturate_twist(twist: np.ndarray, v_max_mps: float, w_max_rad_s: float) -> tuple[np.ndarray, float]:
@@ -44,28 +70,33 @@ def saturate_twist(twist: np.ndarray, v_max_mps: float, w_max_rad_s: float) -> t
     One common scale factor keeps the twist's direction (the ratio of every component).
     """
     t = np.asarray(twist, dtype=np.float64)
-    nv = math.sqrt(float(t[:3] @ t[:3]))
-    nw = math.sqrt(float(t[3:] @ t[3:]))
+    v0, v1, v2, w0, w1, w2 = t.tolist()
+    nv = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    nw = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     s = min(1.0, v_max_mps / nv if nv > 0.0 else 1.0, w_max_rad_s / nw if nw > 0.0 else 1.0)
-    return t * s, s
+    return (t * s if s < 1.0 else t), s
 
 
 def saturate_joint_velocity(dq: np.ndarray, dq_max: np.ndarray) -> tuple[np.ndarray, float]:
     """Scale the whole dq (7,) so |dq_i| ≤ dq_max_i for every joint; returns (dq, scale ≤ 1)."""
     a = np.abs(dq)
     over = a > dq_max
-    s = float(np.min(dq_max[over] / a[over])) if over.any() else 1.0
+    if not any_set(over):
+        return dq, 1.0
+    s = float(np.min(dq_max[over] / a[over]))
     return dq * s, s
 
 
 def scale_into_bounds(dq: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float]:
     """Scale the whole dq (7,) into lo ≤ dq ≤ hi, where lo ≤ 0 ≤ hi; returns (dq, scale in [0, 1])."""
-    s = 1.0
     up = dq > hi
-    if up.any():
-        s = min(s, float(np.min(hi[up] / dq[up])))
     down = dq < lo
-    if down.any():
+    if not any_set(up | down):
+        return dq, 1.0
+    s = 1.0
+    if any_set(up):
+        s = min(s, float(np.min(hi[up] / dq[up])))
+    if any_set(down):
         s = min(s, float(np.min(lo[down] / dq[down])))
     return dq * max(0.0, s), max(0.0, s)
 
@@ -78,12 +109,10 @@ def rate_limit(
     Returns (dq_prev + s (dq - dq_prev), s in [0, 1]).
     """
     step = dq - dq_prev
-    a = np.abs(step)
-    room = ddq_max * dt
-    over = a > room * (1.0 + 1e-9)  # a change already at the limit (up to rounding) passes unchanged
-    if not over.any():
+    use = float((np.abs(step) / (ddq_max * dt)).max())  # the largest change as a fraction of its room
+    if not use > 1.0 + 1e-9:  # a change already at the limit (up to rounding) passes unchanged
         return dq, 1.0
-    s = float(np.min(room[over] / a[over]))
+    s = 1.0 / use
     return dq_prev + s * step, s
 
 
@@ -108,6 +137,11 @@ def position_velocity_bounds(
     up = np.minimum(dq_max * np.minimum(d_up * ramp, 1.0), np.sqrt((2.0 * ddq_brake) * d_up))
     dn = np.minimum(dq_max * np.minimum(d_dn * ramp, 1.0), np.sqrt((2.0 * ddq_brake) * d_dn))
     return -dn, up
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 @dataclass(frozen=True, eq=False)
@@ -167,45 +201,48 @@ class TwistMapper:
         self.sigma_threshold = float(sigma_threshold)
         self.damping_max = float(damping_max)
         # farther than this from both limits, neither the ramp nor the braking bound is below dq_max
-        self._free = self.stop_margin + np.maximum(
+        free = self.stop_margin + np.maximum(
             self.slow_zone - self.stop_margin, self.dq_max**2 / (2.0 * self.ddq_brake)
         )
+        self._q_free_lo = self.q_min + free
+        self._q_free_hi = self.q_max - free
+        self._lo_free = _frozen(-self.dq_max)
+        self._hi_free = _frozen(self.dq_max.copy())
+        self._no_lock = _frozen(np.zeros(7, dtype=bool))
 
     def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lo, hi) joint velocity bounds (7,) at q, rad/s."""
-        if np.all(q - self.q_min >= self._free) and np.all(self.q_max - q >= self._free):
-            return -self.dq_max, self.dq_max.copy()
+        """(lo, hi) joint velocity bounds (7,) at q, rad/s (read-only arrays)."""
+        if all_set((q >= self._q_free_lo) & (q <= self._q_free_hi)):
+            return self._lo_free, self._hi_free
         return position_velocity_bounds(
             q, self.q_min, self.q_max, self.dq_max, self.ddq_brake, self.stop_margin, self.slow_zone
         )
 
     def solve(self, q: np.ndarray, J: np.ndarray, twist: np.ndarray) -> Mapped:
         """Joint velocities (7,) rad/s for the tip twist (6,) at joint positions q (7,) with Jacobian J (6, 7)."""
-        U, S, Vt = np.linalg.svd(J, full_matrices=False)
-        sigma_min = float(S[-1])
-        damping = adaptive_damping(sigma_min, self.sigma_threshold, self.damping_max)
-        manipulability = math.prod(S.tolist())
-        dq = _pinv_from_svd(U, S, Vt, damping) @ twist
+        dq, sigma_min, damping, manipulability = damped_solve(
+            J, twist, self.sigma_threshold, self.damping_max
+        )
         lo, hi = self.bounds(q)
-        limited = (hi < self.dq_max) | (lo > -self.dq_max)
-        locked = np.zeros(7, dtype=bool)
-        fixed = np.zeros(7)
+        locked = self._no_lock
         lam = damping
-        for _ in range(6):
-            over = np.maximum(dq - hi, lo - dq)
-            viol = limited & ~locked & (over > 1e-12)
-            if not viol.any():
-                break
-            i = int(np.argmax(np.where(viol, over, -np.inf)))
-            locked[i] = True
-            fixed[i] = min(hi[i], max(lo[i], dq[i]))
-            free = ~locked
-            Jf = J[:, free]
-            rest = twist - J[:, locked] @ fixed[locked]
-            Uf, Sf, Vtf = np.linalg.svd(Jf, full_matrices=False)
-            lam = adaptive_damping(float(Sf[-1]), self.sigma_threshold, self.damping_max)
-            dq = fixed.copy()
-            dq[free] = _pinv_from_svd(Uf, Sf, Vtf, lam) @ rest
+        if lo is not self._lo_free:  # near a limit: lock the joints the solution drives through their bound
+            locked = np.zeros(7, dtype=bool)
+            limited = (hi < self.dq_max) | (lo > -self.dq_max)
+            fixed = np.zeros(7)
+            for _ in range(6):
+                over = np.maximum(dq - hi, lo - dq)
+                viol = limited & ~locked & (over > 1e-12)
+                if not any_set(viol):
+                    break
+                i = int(np.argmax(np.where(viol, over, -np.inf)))
+                locked[i] = True
+                fixed[i] = min(hi[i], max(lo[i], dq[i]))
+                free = ~locked
+                Jf = J[:, free]
+                rest = twist - J[:, locked] @ fixed[locked]
+                dq = fixed.copy()
+                dq[free], _, lam, _ = damped_solve(Jf, rest, self.sigma_threshold, self.damping_max)
         dq, s_v = saturate_joint_velocity(dq, self.dq_max)
         dq, s_b = scale_into_bounds(dq, lo, hi)
         return Mapped(dq, sigma_min, max(damping, lam), manipulability, locked, s_v * s_b, lo, hi)

@@ -91,6 +91,7 @@ class RobotModel:
         self._model = model
         self._data = model.createData()
         self._tip = model.getFrameId(TIP_FRAME)
+        self._cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
         limits = load_robot_limits()  # the FR3 datasheet, tighter than the URDF
         self.q_min = np.maximum(np.array(model.lowerPositionLimit, dtype=np.float64), limits.q_min)
         self.q_max = np.minimum(np.array(model.upperPositionLimit, dtype=np.float64), limits.q_max)
@@ -103,23 +104,29 @@ class RobotModel:
         return np.array([0.0, -np.pi / 4, 0.0, -3 * np.pi / 4, 0.0, np.pi / 2, np.pi / 4])
 
     def fk(self, q: np.ndarray) -> np.ndarray:
-        """Probe tip pose T_b_p, (4, 4), for joint positions q (7,) rad."""
-        qq = _as_q(q)
-        pin.framesForwardKinematics(self._model, self._data, qq)
-        return np.array(self._data.oMf[self._tip].homogeneous)
+        """Probe tip pose T_b_p, (4, 4), for joint positions q (7,) rad (a new, writable array)."""
+        return self.kinematics(q)[0].copy()
 
     def jacobian(self, q: np.ndarray) -> np.ndarray:
-        """(6, 7) Jacobian of the probe tip: rows [v; w], linear (m/s) and angular (rad/s) in {b} axes."""
-        qq = _as_q(q)
-        return np.array(
-            pin.computeFrameJacobian(self._model, self._data, qq, self._tip, pin.LOCAL_WORLD_ALIGNED)
-        )
+        """(6, 7) Jacobian of the probe tip: rows [v; w], linear (m/s) and angular (rad/s) in {b} axes
+        (a new, writable array)."""
+        return self.kinematics(q)[1].copy()
 
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Both ``fk(q)`` (4, 4) and ``jacobian(q)`` (6, 7) from one kinematics pass."""
+        """T_b_p (4, 4) and the tip Jacobian (6, 7) (as ``fk`` and ``jacobian``) from one kinematics pass.
+
+        The newest result is kept: a second call at the same joint positions (the supervisor after the
+        controller, within one control step) returns the same two arrays without recomputing. They
+        are read-only, so no caller can change what another one sees.
+        """
         qq = _as_q(q)
-        J = np.array(
-            pin.computeFrameJacobian(self._model, self._data, qq, self._tip, pin.LOCAL_WORLD_ALIGNED)
-        )
-        pin.updateFramePlacement(self._model, self._data, self._tip)
-        return np.array(self._data.oMf[self._tip].homogeneous), J
+        key = qq.tobytes()
+        cached = self._cache
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        J = pin.computeFrameJacobian(self._model, self._data, qq, self._tip, pin.LOCAL_WORLD_ALIGNED)
+        T = pin.updateFramePlacement(self._model, self._data, self._tip).homogeneous
+        J.flags.writeable = False
+        T.flags.writeable = False
+        self._cache = (key, T, J)
+        return T, J

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from backend.control.geometry import cross
+from backend.control.geometry import Vec3, cross3, dot3
 
 
 def orientation_law(
@@ -28,5 +28,14 @@ def orientation_law(
         ω_b (3,), rad/s, the probe angular velocity in {b} axes. Near alignment it is ≈ k1 · error angle
         about a_cur × a_des plus ≈ k2 · axial error angle about a_cur.
     """
-    e_ax = cross(x_cur, x_des)
-    return k1 * cross(a_cur, a_des) + k2 * float(e_ax @ a_cur) * a_cur
+    return np.array(orientation_law3(a_cur.tolist(), a_des.tolist(), x_cur.tolist(), x_des.tolist(), k1, k2))
+
+
+def orientation_law3(
+    a_cur: Vec3, a_des: Vec3, x_cur: Vec3, x_des: Vec3, k1: float, k2: float
+) -> tuple[float, float, float]:
+    """:func:`orientation_law` for 3-vectors of Python floats (the control step's form)."""
+    e_ax = cross3(x_cur, x_des)
+    c = cross3(a_cur, a_des)
+    g = k2 * dot3(e_ax, a_cur)
+    return (k1 * c[0] + g * a_cur[0], k1 * c[1] + g * a_cur[1], k1 * c[2] + g * a_cur[2])

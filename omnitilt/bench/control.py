@@ -8,6 +8,12 @@
    average is printed with the table.
 2. reactions: control periods from an injected fault to its effect (zero commanded joint velocity, or
    for excessive force the first step that no longer presses), on the same loop.
+3. live loop (``--live-seconds``): the whole system (twin, backend, console) running; the backend's
+   control loop period, jitter, work time and camera-to-command latency, and the real-time priority
+   its thread was granted (0: normal scheduling).
+
+``--profile N`` prints the N functions of the closed loop with the most own time (cProfile), to see
+where a control step spends it.
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ class Loop:
         q0 = model.q_home
         tip = model.fk(q0)[:3, 3]
         self.plant = KinematicPlant(
-            model,
+            RobotModel(),  # its own model: the plant's forward kinematics must not be the controller's
             q0,
             lag_s=0.015,
             plane_point_b=tip + UP * 7.0 / stiffness_n_per_m,
@@ -177,6 +183,13 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--steps", type=int, default=20_000, help="closed-loop steps to time (>= 20000)")
     parser.add_argument("--json", type=Path, help="write the results as JSON to this path")
     parser.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="N",
+        help="print the N closed-loop functions with most own time",
+    )
+    parser.add_argument(
         "--live-seconds",
         type=float,
         default=20.0,
@@ -192,6 +205,8 @@ def main(argv: list[str]) -> int:
     model = RobotModel()
     load = os.getloadavg()
     step = core_step_times(model, args.steps)
+    if args.profile > 0:
+        profile_loop(model, args.steps, args.profile)
     react = reactions(model)
 
     print(
@@ -224,6 +239,7 @@ def main(argv: list[str]) -> int:
             ("work_p99_s", 1e6, "µs"),
             ("latency_s", 1e3, "ms"),
             ("latency_p99_s", 1e3, "ms"),
+            ("rt_priority", 1.0, ""),
         ):
             if key in live:
                 print(f"{key:<22} {live[key] * scale:>9.2f} {unit}")
@@ -242,6 +258,21 @@ def main(argv: list[str]) -> int:
             )
         )
     return 0
+
+
+def profile_loop(model: RobotModel, steps: int, top: int) -> None:
+    """Print the ``top`` functions with the most own time over ``steps`` closed-loop steps (cProfile)."""
+    import cProfile
+    import pstats
+
+    loop = Loop(model)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    for _ in range(steps):
+        loop.step()
+    profiler.disable()
+    print(f"profile of {steps} closed-loop steps (controller, supervisor and the kinematic plant)")
+    pstats.Stats(profiler, stream=sys.stdout).sort_stats("tottime").print_stats(top)
 
 
 def live_loop(seconds: float) -> dict[str, float]:
