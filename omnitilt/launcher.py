@@ -258,6 +258,8 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
                 *common,
                 "--record-dir",
                 args.runs_dir,
+                "--rt-priority",
+                str(args.rt_priority),
                 *(["--config", args.config] if args.config else []),
             ],
         ),
@@ -300,6 +302,12 @@ def main(argv: list[str]) -> int:
         "--operator-token", default=None, help="console operator token (generated if omitted)"
     )
     parser.add_argument("--no-console", action="store_true", help="run twin and backend only")
+    parser.add_argument(
+        "--rt-priority",
+        type=int,
+        default=50,
+        help="SCHED_FIFO priority of the backend's control loop (1-99; 0 = normal scheduling)",
+    )
     parser.add_argument(
         "--runs-dir",
         default="runs",
