@@ -76,8 +76,11 @@ class StreamMeter:
         self.window_s = window_s
         self.arrivals: collections.deque[float] = collections.deque()
         self.count = 0
+        self.first_s: float | None = None
 
     def add(self, now_s: float) -> None:
+        if self.first_s is None:
+            self.first_s = now_s
         self.arrivals.append(now_s)
         self.count += 1
         while self.arrivals and self.arrivals[0] < now_s - self.window_s:
@@ -92,10 +95,16 @@ class StreamMeter:
         return math.inf if last is None else max(0.0, now_s - last)
 
     def rate_hz(self, now_s: float) -> float:
-        """Arrivals per second over the window ending now (0 when fewer than two arrivals in it)."""
-        recent = [t for t in self.arrivals if t >= now_s - self.window_s]
+        """Arrivals per second over the window ending now (0 when fewer than two arrivals in it).
+
+        Once the stream has been seen for a whole window this is the count in the window over the
+        window's length, so a burst after a stall does not read as a fast stream and a stream that
+        stops reads slower at once; before that, the count over the span of the arrivals so far."""
+        recent = [t for t in self.arrivals if t > now_s - self.window_s]
         if len(recent) < 2:
             return 0.0
+        if self.first_s is not None and now_s - self.first_s >= self.window_s:
+            return len(recent) / self.window_s
         span = recent[-1] - recent[0]
         return (len(recent) - 1) / span if span > 0 else 0.0
 

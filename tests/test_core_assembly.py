@@ -53,6 +53,14 @@ def test_stream_meter_rate_and_age():
     assert m.rate_hz(11.0) == pytest.approx(30.0)
     assert m.age_s(11.5) == pytest.approx(0.5)
     assert m.rate_hz(13.0) == 0.0  # nothing in the window any more
+    # a stall then a burst: 10 frames within 0.1 s after a silent second read 10 per second, not 100
+    for k in range(10):
+        m.add(20.0 + k / 100.0)
+    assert m.rate_hz(20.1) == pytest.approx(10.0)
+    # a stream that stops reads slower at once (half the window's arrivals are left after half a window)
+    for k in range(30):
+        m.add(30.0 + k / 30.0)
+    assert m.rate_hz(30.0 + 29 / 30.0 + 0.5) == pytest.approx(15.0, abs=1.0)
 
 
 def test_perceive_pairs_by_stamp_and_once(core, twin):
