@@ -101,6 +101,7 @@ class Patient:
         self.cfg = body
         self.shape = SkinShape(body.shape, radius_m=body.radius_m, semi_axes_m=body.semi_axes_m)
         self.skin_pt = self.shape.quadric
+        self._alpha = (float(self.skin_pt.A[0, 0]), float(self.skin_pt.A[1, 1]), float(self.skin_pt.A[2, 2]))
         self.half_extent = (float(body.half_extent_m[0]), float(body.half_extent_m[1]))
         self.table_z_pt = -float(body.table_depth_m)
         # the target on the skin: straight down from above the footprint point
@@ -147,8 +148,7 @@ class Patient:
         d = self._table_d_b - float(self._table_n_b @ p)
         if np.allclose(n, [0.0, 0.0, 1.0], rtol=0.0, atol=1e-12):
             n = np.array([0.0, 0.0, 1.0])
-        alpha = (float(self.skin_pt.A[0, 0]), float(self.skin_pt.A[1, 1]), float(self.skin_pt.A[2, 2]))
-        return SceneGeometry(alpha, self.T_pt_body, self.half_extent, self.table_z_pt, n, d)
+        return SceneGeometry(self._alpha, self.T_pt_body, self.half_extent, self.table_z_pt, n, d)
 
     def inside_footprint(self, X_body: np.ndarray) -> np.ndarray:
         """(M,) bool: points X_body (M, 3) lie over the body's footprint (not over the bare table)."""
@@ -159,11 +159,10 @@ class Patient:
         """Whether a probe whose tip is at ``tip_pt`` (3,) in {pt} can touch the skin: over the
         footprint and within ``reach_m`` of the skin (first-order distance, never an overestimate
         for these convex shapes)."""
-        x, y, z = float(tip_pt[0]), float(tip_pt[1]), float(tip_pt[2])
+        x, y, z = tip_pt.tolist()
         if abs(x) > self.half_extent[0] + reach_m or abs(y) > self.half_extent[1] + reach_m:
             return False
-        q = self.skin_pt
-        ax, ay, az = q.A[0, 0], q.A[1, 1], q.A[2, 2]
+        ax, ay, az = self._alpha
         f = ax * x * x + ay * y * y + az * z * z + z
         grad = math.sqrt((2 * ax * x) ** 2 + (2 * ay * y) ** 2 + (2 * az * z + 1.0) ** 2)
         return f / grad <= reach_m

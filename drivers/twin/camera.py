@@ -148,8 +148,9 @@ class D405:
         palette = np.array(
             [np.array(cfg.background_rgb) * 0.6, cfg.skin_rgb, cfg.background_rgb, cfg.housing_rgb]
         )
-        self._lut = np.zeros((1, 256, 3), dtype=np.uint8)  # label -> RGB base colour
-        self._lut[0, :4] = np.round(palette).astype(np.uint8)
+        lut = np.zeros((256, 3), dtype=np.uint8)  # label -> RGB base colour
+        lut[:4] = np.round(palette).astype(np.uint8)
+        self._luts = [np.ascontiguousarray(lut[:, c]).reshape(1, 256) for c in range(3)]  # one per channel
         self._noise = rng.standard_normal(self.NOISE_BANK + W * H, dtype=np.float32)
         self._hole_grid = (math.ceil(H / cfg.hole_size_px) + 1, math.ceil(W / cfg.hole_size_px) + 1)
         self._hole_threshold = self._calibrate_holes(rng)
@@ -234,7 +235,7 @@ class D405:
             t_table = f32(d - (n[0] * ox + n[1] * oy + n[2] * oz)) / den
             t_table[~(t_table > 0)] = inf
         skin_first = t_skin <= t_table
-        t = np.where(skin_first, t_skin, t_table)
+        t = np.minimum(t_skin, t_table)  # neither holds NaN
         label = np.uint8(LABEL_TABLE) - skin_first.view(np.uint8)  # LABEL_SKIN where the skin is nearer
         housing = self._t_housing < t
         np.minimum(t, self._t_housing, out=t)
@@ -258,10 +259,10 @@ class D405:
         np.clip(gain, 0.6, 1.15, out=gain)
         gain *= np.float32(1.0) + np.float32(0.02) * noise
         tex = self.texture.sample(x_pt.reshape(H, W), y_pt.reshape(H, W)).ravel()
-        gain = np.where(label == LABEL_SKIN, gain * tex, gain)
+        np.multiply(gain, tex, out=gain, where=label == LABEL_SKIN)
         g8 = (gain * np.float32(128.0)).astype(np.uint8).reshape(H, W)  # gain <= 1.15 · 1.5 · 1.1 < 2
-        base = cv2.LUT(cv2.merge([label.reshape(H, W)] * 3), self._lut)
-        color = cv2.multiply(base, cv2.merge([g8, g8, g8]), scale=1.0 / 128.0)
+        label2d = label.reshape(H, W)
+        color = cv2.merge([cv2.multiply(cv2.LUT(label2d, lut), g8, scale=1.0 / 128.0) for lut in self._luts])
         # depth
         Z = t.reshape(H, W)
         if cfg.flying_pixel_fraction > 0:

@@ -63,13 +63,26 @@ class ContactModel:
         self.cfg = tissue
         self.points_p = np.asarray(points_p, dtype=float)
         m = len(self.points_p)
-        self.weight = 1.0 / m
+        self.weight = w = 1.0 / m
+        self._points_h = np.column_stack([self.points_p, np.ones(m)])  # (M, 4) homogeneous, in {p}
         # (6, 3M): stacked per-point forces in {p} -> [Σ f; Σ r × f] about the tip
         W = np.zeros((6, 3 * m))
         for i, (x, y, z) in enumerate(self.points_p):
             W[:3, 3 * i : 3 * i + 3] = np.eye(3)
             W[3:, 3 * i : 3 * i + 3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
         self._W = W
+
+        # the tissue law per sample point (each carries 1/M of it), as (M,) rows for cheap products
+        def row(value: float) -> np.ndarray:
+            return np.full(m, value)
+
+        self._k = row(tissue.stiffness_n_per_m * w)
+        self._k2 = row(tissue.stiffening_n_per_m2 * w)
+        self._c = row(tissue.damping_n_s_per_m * w)
+        self._cv = row(tissue.friction_viscous_n_s_per_m * w)
+        self._mu = row(tissue.friction_coefficient)
+        self._vs2 = row(tissue.friction_slip_speed_m_s**2)
+        self._zero = np.zeros(m)
         self._prev: np.ndarray | None = None
 
     def reset(self) -> None:
@@ -81,36 +94,46 @@ class ContactModel:
 
         dt_s: time since the previous call (None: do not differentiate and do not remember).
         """
-        R = T_pt_p[:3, :3]
-        X = self.points_p @ R.T + T_pt_p[:3, 3]
+        X = np.dot(self._points_h, T_pt_p.T)  # (M, 4) homogeneous face points in {pt}
         prev = self._prev
         if dt_s is not None:
             self._prev = X
-        d, N = skin.distance(X)
-        touching = d < 0.0
-        if not touching.any():
+        d, N = skin.distance(X)  # N: (M, 4) rows [n, 0]
+        d_min = float(np.minimum.reduce(d))
+        if not d_min < 0.0:
             return NO_CONTACT
-        cfg = self.cfg
-        depth = np.maximum(-d, 0.0)
+        touching = d < 0.0
+        # normal force per point (the tissue law at indentation -d, weighted), zero where not touching
+        fn = d * self._k2
+        fn -= self._k
+        fn *= d
         if dt_s is not None and prev is not None and dt_s > 0.0:
-            V = (X - prev) * (1.0 / dt_s)
-            vn = (V * N).sum(axis=1)
+            V = X - prev  # (M, 4) rows [v·dt, 0]
+            V *= 1.0 / dt_s
+            vn = np.dot(V * N, _ONES4)
             Vt = V - vn[:, None] * N
-            ss = (Vt * Vt).sum(axis=1)
+            fn -= self._c * vn
+            np.maximum(fn, self._zero, out=fn)
+            fn *= touching
+            # force the probe exerts on the body at each point, in {pt}: pushes in, drags along its motion
+            slip = np.dot(Vt * Vt, _ONES4)
+            slip += self._vs2
+            np.sqrt(slip, out=slip)
+            drag = fn * self._mu
+            drag /= slip
+            drag += self._cv * touching
+            F = drag[:, None] * Vt
+            F -= fn[:, None] * N
         else:
-            V = vn = Vt = None
-        fn = (cfg.stiffness_n_per_m + cfg.stiffening_n_per_m2 * depth) * depth
-        if vn is not None:
-            fn -= cfg.damping_n_s_per_m * vn
-        fn = np.maximum(fn, 0.0) * (touching * self.weight)
-        # force the probe exerts on the body at each point, in {pt}: pushes in, drags along its motion
-        F = fn[:, None] * -N
-        if Vt is not None:
-            drag = cfg.friction_coefficient * fn / np.sqrt(ss + cfg.friction_slip_speed_m_s**2)
-            drag += touching * (self.weight * cfg.friction_viscous_n_s_per_m)
-            F += drag[:, None] * Vt
-        wrench = self._W @ (F @ R).ravel()
-        return ContactState(wrench, float(fn.sum()), True, float(depth.max()))
+            np.maximum(fn, self._zero, out=fn)
+            fn *= touching
+            F = (-fn)[:, None] * N
+        # rows [f, 0] · T[:, :3] = f · R: the forces in {p}
+        wrench = np.dot(self._W, np.dot(F, T_pt_p[:, :3]).ravel())
+        return ContactState(wrench, float(np.add.reduce(fn)), True, -d_min)
+
+
+_ONES4 = np.ones(4)
 
 
 def truth_angles(R_b_p: np.ndarray, normal_b: np.ndarray) -> tuple[float, float]:

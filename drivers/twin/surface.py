@@ -130,34 +130,50 @@ class SkinShape:
         else:
             raise ValueError(f"skin shape {kind!r} is not 'plane', 'cylinder' or 'ellipsoid'")
         self.radius_m = radius_m
-        self._alpha = np.diag(self.quadric.A).copy()
+        ax, ay, az = (float(a) for a in np.diag(self.quadric.A))
+        # f = αx x² + αy y² + αz z² + z on homogeneous rows [x, y, z, 1]: [∇f, 0] = X·Hg,
+        # [2α ∘ ∇f, 0] = X·Hk, and 2f = Σ X ∘ (X·Hf) (each row)
+        self._Hg = np.array([[2 * ax, 0, 0, 0], [0, 2 * ay, 0, 0], [0, 0, 2 * az, 0], [0, 0, 1.0, 0]])
+        self._Hk = np.array(
+            [[4 * ax * ax, 0, 0, 0], [0, 4 * ay * ay, 0, 0], [0, 0, 4 * az * az, 0], [0, 0, 2 * az, 0]]
+        )
+        self._Hf = np.array([[2 * ax, 0, 0, 0], [0, 2 * ay, 0, 0], [0, 0, 2 * az, 1.0], [0, 0, 1.0, 0]])
+        self._a2 = np.array([2 * ax, 2 * ay, 2 * az, 0.0])  # G ∘ G -> 2 Gᵀ diag(α) G
 
     def distance(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Signed distances (M,) (positive outside) and unit outward normals (M, 3) of the nearest skin
-        points, for points X (M, 3) in {pt}. Exact for plane and cylinder; for the ellipsoid one
-        Newton step along the gradient (error of second order in distance × curvature)."""
+        """Signed distances (M,) (positive outside) and unit outward normals of the nearest skin points,
+        for points X (M, 4) in {pt} as homogeneous rows ``[x, y, z, 1]``; the normals come as (M, 4)
+        rows ``[nx, ny, nz, 0]``. Exact for plane and cylinder; for the ellipsoid one Newton step along
+        the gradient (error of second order in distance × curvature).
+
+        Ellipsoid: with G = ∇f(X), the step s solves f(X + s·G) = 0 (the root nearest 0), the normal is
+        ∇f(X + s·G) = G + s·(2α ∘ G) and the distance -s·|G|. G, 2α ∘ G and the factors of 2f are linear
+        in the homogeneous X: products with constant (4, 4) matrices (row sums are products with ones).
+        """
         if self.kind == "plane":
-            return X[:, 2].copy(), np.broadcast_to(_EZ, X.shape)
+            return X[:, 2].copy(), np.broadcast_to(_EZ4, X.shape)
         if self.kind == "cylinder":
             r = self.radius_m
-            N = X * _XZ
+            N = X * _XZ4
             N[:, 2] += r
             rho = np.hypot(N[:, 0], N[:, 2])
             N /= rho[:, None]
             return rho - r, N
-        a2 = 2.0 * self._alpha
-        G = X * a2
-        G[:, 2] += 1.0
-        f = 0.5 * (G * X).sum(axis=1) + 0.5 * X[:, 2]
+        G = np.dot(X, self._Hg)  # (M, 4) [∇f, 0]
+        f2 = np.dot(X * np.dot(X, self._Hf), _ONES4)  # 2 f
         GG = G * G
-        gg = GG.sum(axis=1)
-        a = GG @ self._alpha
-        s = -2.0 * f / (gg + np.sqrt(np.maximum(gg * gg - 4.0 * a * f, 0.0)))
-        N = (X + s[:, None] * G) * a2
-        N[:, 2] += 1.0
-        N /= np.sqrt((N * N).sum(axis=1))[:, None]
-        return -s * np.sqrt(gg), N
+        gg = np.dot(GG, _ONES4)  # |G|²
+        den = gg * gg
+        den -= np.dot(GG, self._a2) * f2  # |G|⁴ - 4 (Gᵀ diag(α) G) f
+        np.maximum(den, 0.0, out=den)
+        np.sqrt(den, out=den)
+        den += gg
+        sn = f2 / den  # -s
+        N = G - sn[:, None] * np.dot(X, self._Hk)
+        N /= np.sqrt(np.dot(N * N, _ONES4))[:, None]
+        return sn * np.sqrt(gg), N
 
 
-_EZ = np.array([0.0, 0.0, 1.0])
-_XZ = np.array([1.0, 0.0, 1.0])
+_EZ4 = np.array([0.0, 0.0, 1.0, 0.0])
+_XZ4 = np.array([1.0, 0.0, 1.0, 0.0])
+_ONES4 = np.ones(4)

@@ -109,13 +109,20 @@ def _check_pose(T: np.ndarray) -> np.ndarray:
     T = np.asarray(T)
     if T.shape != (4, 4) or T.dtype.kind != "f":
         raise UltrasoundError(f"T_body_p must be a (4, 4) float array, got shape {T.shape} dtype {T.dtype}")
-    if not np.isfinite(T).all():
+    rows = T.tolist()  # plain floats: cheaper than array calls on a 4×4
+    if not all(math.isfinite(v) for row in rows for v in row):
         raise UltrasoundError("T_body_p contains NaN or infinity")
-    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
-        raise UltrasoundError(f"T_body_p last row must be [0, 0, 0, 1], got {T[3].tolist()}")
-    R = T[:3, :3]
-    err = float(np.abs(R.T @ R - np.eye(3)).max())
-    if err > 1e-6 or np.linalg.det(R) < 0:
+    if any(abs(v - w) > 1e-9 + 1e-5 * w for v, w in zip(rows[3], (0.0, 0.0, 0.0, 1.0))):
+        raise UltrasoundError(f"T_body_p last row must be [0, 0, 0, 1], got {rows[3]}")
+    c = [[row[k] for row in rows[:3]] for k in range(3)]  # the columns of R
+    err = max(
+        abs(sum(a * b for a, b in zip(c[i], c[j])) - (1.0 if i == j else 0.0))
+        for i in range(3)
+        for j in range(3)
+    )
+    (a1, a2, a3), (b1, b2, b3), (c1, c2, c3) = c
+    det = a1 * (b2 * c3 - b3 * c2) - a2 * (b1 * c3 - b3 * c1) + a3 * (b1 * c2 - b2 * c1)
+    if err > 1e-6 or det < 0:
         raise UltrasoundError(f"T_body_p rotation is not a proper rotation (orthonormality error {err:.2e})")
     return T.astype(np.float64)
 

@@ -38,6 +38,8 @@ class WrenchEstimator:
         self._noise_block = -1
         self._com = tuple(float(c) for c in cfg.payload_com_p_m)
         self.filtered = np.zeros(6)
+        self._beta_dt = -1.0  # the physics step the filter factor _beta belongs to
+        self._beta = 0.0
 
     def reset(self, true_wrench_p: np.ndarray) -> None:
         """Settle the filter on ``true_wrench_p`` (6,) (after the probe was placed)."""
@@ -45,8 +47,10 @@ class WrenchEstimator:
 
     def update(self, true_wrench_p: np.ndarray, dt_s: float) -> None:
         """Advance the lag by one physics step of ``dt_s`` with the true wrench (6,)."""
-        beta = 1.0 - math.exp(-dt_s / self.cfg.lag_s)
-        self.filtered += beta * (true_wrench_p - self.filtered)
+        if dt_s != self._beta_dt:
+            self._beta_dt = dt_s
+            self._beta = 1.0 - math.exp(-dt_s / self.cfg.lag_s)
+        self.filtered += self._beta * (true_wrench_p - self.filtered)
 
     def payload_wrench_p(self, R_b_p: np.ndarray) -> np.ndarray:
         """(6,) the reading an unmodelled payload causes at orientation R_b_p (3, 3): the robot holds
