@@ -23,7 +23,6 @@ from tests.test_console_fixture import (
     FakeBackend,
     field,
     hide_notifications,
-    launch_chromium,
     open_console,
     roi_outline_pixels,
     scene_canvas,
@@ -75,16 +74,6 @@ def system(tmp_path_factory):
         finally:
             console.stop()
             bus.close()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch_chromium(pw)
-        yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")

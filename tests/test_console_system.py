@@ -40,7 +40,6 @@ from tests.test_console_fixture import (
     bmode_digest,
     field,
     hide_notifications,
-    launch_chromium,
     open_console,
     roi_outline_pixels,
     scene_pixels,
@@ -161,16 +160,6 @@ def system(tmp_path_factory):
     finally:
         console.stop()
         sim.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = launch_chromium(pw)
-        yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
