@@ -51,6 +51,7 @@ from bus.messages import (
     RobotState,
     SurfaceEstimate,
     TeleopTwist,
+    json_safe,
 )
 
 # stream name -> the driver whose liveliness token vouches for it
@@ -116,21 +117,6 @@ class _Surface:
     normal_b: np.ndarray
     stamp_s: float
     estimate: SurfaceEstimate
-
-
-def _json_safe(value: Any) -> Any:
-    """Plain JSON for Event / CommandReply data: arrays to lists, non-finite floats to None."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        return _json_safe(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 class BackendCore:
@@ -216,7 +202,7 @@ class BackendCore:
             stamp_s=max(0.0, now_s),
             kind=kind,
             text=text,
-            data=_json_safe(data or {}),
+            data=json_safe(data or {}),
         )
         self._events.append(ev)
         self._last_event = text
@@ -288,14 +274,12 @@ class BackendCore:
                 self._estop = False
                 self.supervisor.reset()
             self._flush_workflow_events()
-            return CommandReply(
-                name=cmd.name, accepted=True, state=self.workflow.state, data=_json_safe(data)
-            )
+            return CommandReply(name=cmd.name, accepted=True, state=self.workflow.state, data=json_safe(data))
 
     def set_loop_stats(self, stats: dict) -> None:
         """The live shell's loop statistics (period, jitter, latency), reported in ``status().loop``."""
         with self._lock:
-            self._loop = _json_safe(dict(stats))
+            self._loop = json_safe(dict(stats))
 
     # ----------------------------------------------------------------------------------------------
     # perception
@@ -627,7 +611,7 @@ class BackendCore:
                 a_des=np.asarray(out.a_des, dtype=np.float64) if out is not None else NAN3,
                 normal_b=surface.normal_b if surface is not None else NAN3,
                 surface_age_s=now_s - surface.stamp_s if surface is not None else math.inf,
-                streams=_json_safe(self._stream_report(now_s)),
+                streams=json_safe(self._stream_report(now_s)),
                 loop=dict(self._loop),
                 safety=[{"code": r.code, "action": r.action, "text": r.text} for r in decision.reasons]
                 if decision is not None

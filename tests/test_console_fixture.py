@@ -23,6 +23,7 @@ from bus import keys
 from bus import messages as m
 from bus.calibration import load_calibration
 from bus.session import Bus, open_session
+from omnitilt.bench.console import CHROMIUM, CHROMIUM_ARGS
 
 HOME_Q = np.array([0.0, -0.35, 0.0, -2.3, 0.0, 1.95, 0.785])
 BEST_TILT_DEG = 18.0
@@ -483,23 +484,13 @@ def test_fake_backend_streams_decode_and_commands_reply(bus_endpoint: str) -> No
 # -------------------------------------------------------------------------------------------------
 # browser helpers shared by the console's browser tests
 
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 VIEWPORT = {"width": 1280, "height": 800}
 UI_TIMEOUT_MS = 90_000  # software rendering on a shared two-core machine is slow; nothing here is timed
 
 
 def launch_chromium(playwright: Any) -> Any:
     """Debian's chromium, headless, software WebGL."""
-    return playwright.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=CHROMIUM_ARGS)
+    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
 
 
 def open_console(browser: Any, url: str) -> Any:

@@ -24,7 +24,7 @@ import numpy as np
 from backend.config import ConfigError, load_config
 from backend.core import BackendCore
 from backend.lockstep import Lockstep, LockstepConfig
-from bus.messages import Event
+from bus.messages import Event, json_safe
 
 
 class ExperimentError(RuntimeError):
@@ -196,24 +196,10 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str = ""
     return "\n".join(lines)
 
 
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return _plain(value.item())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def write_json(path: str | None, results: dict[str, Any]) -> None:
     if path:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(_plain(results), indent=2) + "\n")
+        Path(path).write_text(json.dumps(json_safe(results), indent=2) + "\n")
         print(f"results: {path}")
 
 
