@@ -49,6 +49,11 @@ if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   touch "$stamp"
 fi
 
+# compiled kernels: numba compiles them on the first import after a change and caches the machine code
+# next to the sources; doing it here keeps that first import out of a running system's start-up
+echo "setup.sh: loading the compiled kernels (compiling them the first time takes about half a minute)"
+.venv/bin/python -c "import backend.perception, backend.control, drivers.twin"
+
 case "$mode" in
   install) echo "setup.sh: installed; run .venv/bin/omnitilt --help" ;;
   sim) exec .venv/bin/omnitilt sim "$@" ;;

@@ -3,9 +3,19 @@
 Each control period (default 1 ms) the shell
 
 1. delivers what the twin's devices produced, at their own rates: the robot state, the two camera
-   frames (handed to the core ``perception_latency_s`` after capture, then ``core.perceive``), and the
-   B-mode frame (then ``core.score``);
+   frames (captured at the camera rate, handed to the core ``perception_latency_s`` later, then
+   ``core.perceive``) and the B-mode frame (captured at the B-mode rate, handed over
+   ``bmode_latency_s`` later, then ``core.score``);
 2. runs ``core.control_step`` and steps the twin by one period with the commanded joint velocities.
+
+Rendering (``LockstepConfig.render``): "inline" renders each frame in this process at its capture
+instant; "process" hands a snapshot of the twin at the capture instant to a render worker process
+(:class:`drivers.twin.render_worker.RenderWorker`) and collects the frame when it is due, so the
+cameras and the scanner render on the other core while this one steps the physics and the core. Both
+modes give identical recordings for a seed. A process-mode shell owns a child process: end it with
+:meth:`Lockstep.close` or ``with Lockstep(...) as ls:`` (it also ends when the shell is garbage
+collected, when the interpreter exits and when this process dies). As with any spawned process, a
+script that builds one at import time needs the ``if __name__ == "__main__":`` guard.
 
 It runs as fast as the CPU allows and records a time series of truth and estimates into numpy arrays
 (:class:`Recording`) for experiments and tests. The same core code runs in the live shell.
@@ -14,9 +24,10 @@ It runs as fast as the CPU allows and records a time series of truth and estimat
 from __future__ import annotations
 
 import collections
+import contextlib
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +37,7 @@ from backend.core import BackendCore
 from backend.safety import ACTIONS
 from backend.workflow import STATES
 from bus.messages import (
+    BmodeFrame,
     Command,
     CommandReply,
     Event,
@@ -34,42 +46,79 @@ from bus.messages import (
     RgbdFrame,
     SurfaceEstimate,
 )
+from drivers.twin.render_worker import RenderWorker, RenderWorkerError
 
 SAFETY_ACTIONS = ACTIONS  # the supervisor's reactions, in the order the recording codes them
-# the parts of a lockstep step whose wall time is accumulated in ``Lockstep.timings``
-TIMED = (
-    "robot_state",
-    "camera_render",
-    "perceive",
-    "bmode_render",
-    "score",
-    "control_step",
-    "record",
-    "twin_step",
-)
+RENDER_MODES = ("inline", "process")
+# the parts of a lockstep step whose wall time (s) is accumulated in ``Lockstep.timings``, per render
+# mode. Inline: ``camera_render`` / ``bmode_render`` render at the capture instant. Process:
+# ``render_submit`` snapshots the twin and sends the requests, ``camera_wait`` / ``bmode_wait`` take
+# in a due frame (waiting for it if the worker has not finished it, then copying it out of shared
+# memory); the worker's own rendering (on the other core, not part of this process's wall time) is
+# reported as ``worker_camera_render`` / ``worker_bmode_render``.
+TIMED: dict[str, tuple[str, ...]] = {
+    "inline": (
+        "robot_state",
+        "camera_render",
+        "perceive",
+        "bmode_render",
+        "score",
+        "control_step",
+        "record",
+        "twin_step",
+    ),
+    "process": (
+        "robot_state",
+        "render_submit",
+        "camera_wait",
+        "perceive",
+        "bmode_wait",
+        "score",
+        "control_step",
+        "record",
+        "twin_step",
+        "worker_camera_render",
+        "worker_bmode_render",
+    ),
+}
 DRIVERS = ("robot", "camera-left", "camera-right", "ultrasound")  # the drivers the twin stands in for
 
 
 class LockstepError(RuntimeError):
-    """A lockstep run that cannot proceed (bad period, a wait that timed out); says what and why."""
+    """A lockstep run that cannot proceed (bad period, a wait that timed out, a failed render worker);
+    says what and why."""
 
 
 @dataclass(frozen=True)
 class LockstepConfig:
     """control_period_s: simulated control period (s). perception_latency_s: camera capture to the
     frames reaching the core (s; transport and queueing, the core's compute is extra in live).
+    bmode_latency_s: B-mode capture to the frame reaching the core (s; a frame grabber's delivery; the
+    core scores a frame at the angles of its stamp, so a sweep does not depend on it).
     record_period_s: sampling period of the recorded time series (s; a multiple of the control period).
+    render: "inline" (render in this process) or "process" (a render worker process; see the module
+    docstring). render_timeout_s: the longest wait (s) for one frame from the worker, its start-up
+    included.
     """
 
     control_period_s: float = 0.001
     perception_latency_s: float = 0.015
+    bmode_latency_s: float = 0.02
     record_period_s: float = 0.01
+    render: str = "inline"
+    render_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.control_period_s <= 0.02:
             raise LockstepError(f"control_period_s {self.control_period_s} must lie in [1e-4, 0.02] s")
-        if self.perception_latency_s < 0.0:
-            raise LockstepError(f"perception_latency_s {self.perception_latency_s} must be >= 0")
+        for name in ("perception_latency_s", "bmode_latency_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise LockstepError(f"{name} {value} must lie in [0, 1] s")
+        if self.render not in RENDER_MODES:
+            raise LockstepError(f"render {self.render!r} is not one of {list(RENDER_MODES)}")
+        if not self.render_timeout_s > 0.0:
+            raise LockstepError(f"render_timeout_s {self.render_timeout_s} must be > 0 s")
         if self.record_period_s < self.control_period_s:
             raise LockstepError(
                 f"record_period_s {self.record_period_s} must be >= control_period_s {self.control_period_s}"
@@ -110,8 +159,8 @@ class Recording:
     surface_age (s); state (index into ``backend.workflow.STATES``); safety (index into
     ``SAFETY_ACTIONS``); a_cur (T, 3) probe axis in {b}; tip (T, 3) probe tip in {b} (m); dq_norm (rad/s).
     scores: one row per scored B-mode frame: [stamp, frame_stamp, tilt, inplane, score, intensity,
-    sweep_id, truth_tilt]. events: every core event. surfaces: one row per perceived pair:
-    [camera stamp, valid, rmse_m, n_inliers, compute_s].
+    sweep_id, truth_tilt] (truth_tilt: the true tilt when the frame was taken). events: every core
+    event. surfaces: one row per perceived pair: [camera stamp, valid, rmse_m, n_inliers, compute_s].
     """
 
     arrays: dict[str, np.ndarray]
@@ -145,19 +194,33 @@ class Recording:
         )
 
 
+@contextlib.contextmanager
+def _worker_errors() -> Iterator[None]:
+    """Re-raise a render worker's failure as a :class:`LockstepError`."""
+    try:
+        yield
+    except RenderWorkerError as exc:
+        raise LockstepError(f"render worker: {exc}") from None
+
+
 class Lockstep:
     """Steps ``twin`` and ``core`` together (see the module docstring).
 
     Args:
-        twin: a ``drivers.twin.Twin`` (its ``t``, ``step``, ``robot_state``, ``camera_frames``,
-            ``bmode``, ``truth`` and rates ``robot_hz``, ``camera_hz``, ``bmode_hz``).
+        twin: a ``drivers.twin.Twin`` (its ``t``, ``step``, ``robot_state``, ``snapshot``,
+            ``camera_frames``, ``bmode``, ``truth``, rates ``robot_hz``, ``camera_hz``, ``bmode_hz``;
+            with ``render="process"`` also ``scenario``, ``calibration`` and ``stamp_offset_s``, from
+            which the worker builds its own twin: set up the twin's devices before this shell starts).
         core: the backend core to drive.
-        cfg: periods and latency.
+        cfg: periods, latencies and the render mode.
         on_event: called with every core event as it happens (progress lines, tests).
 
     Attributes:
-        timings: wall time (s) spent in each part of the step (see ``TIMED``), for speed reports.
+        timings: wall time (s) spent in each part of the step (see ``TIMED`` for the render mode), for
+            speed reports.
         wall_s: wall time (s) spent in :meth:`run` / :meth:`run_until`.
+        worker: the render worker (``render="process"``), else None.
+        closed: True after :meth:`close`.
     """
 
     def __init__(
@@ -178,10 +241,13 @@ class Lockstep:
         self._next_robot = t0
         self._next_camera = t0
         self._next_bmode = t0
-        self._pending: collections.deque[tuple[float, list[RgbdFrame]]] = collections.deque()
+        # captured frames not yet handed to the core: (due time, frames or a worker request id)
+        self._pending_camera: collections.deque[tuple[float, list[RgbdFrame] | int]] = collections.deque()
+        # (due time, true tilt at capture, frame or a worker request id)
+        self._pending_bmode: collections.deque[tuple[float, float, BmodeFrame | int]] = collections.deque()
         self._rows: dict[str, list[Any]] = {k: [] for k in CHANNELS}
         self._next_record = t0
-        self.timings: dict[str, float] = dict.fromkeys(TIMED, 0.0)
+        self.timings: dict[str, float] = dict.fromkeys(TIMED[self.cfg.render], 0.0)
         self._scores: list[list[float]] = []
         self._surfaces: list[list[float]] = []
         self._events: list[Event] = []
@@ -190,6 +256,22 @@ class Lockstep:
         self.last_surface: SurfaceEstimate | None = None
         self.steps = 0
         self.wall_s = 0.0
+        self.worker: RenderWorker | None = None
+        self.closed = False
+        if self.cfg.render == "process":
+            missing = [a for a in ("scenario", "calibration", "stamp_offset_s") if not hasattr(twin, a)]
+            if missing:
+                raise LockstepError(
+                    f"render='process' builds the worker's twin from the twin's {missing}, which "
+                    f"{type(twin).__name__} lacks; use render='inline' for it"
+                )
+            with _worker_errors():
+                self.worker = RenderWorker(
+                    twin.scenario,
+                    twin.calibration,
+                    stamp_offset_s=twin.stamp_offset_s,
+                    timeout_s=self.cfg.render_timeout_s,
+                )
         for name in DRIVERS:
             core.on_liveliness(name, True, t0)
 
@@ -202,11 +284,28 @@ class Lockstep:
     def events(self) -> list[Event]:
         return list(self._events)
 
+    @property
+    def worker_startup_s(self) -> float | None:
+        """Wall time (s) from starting the render worker until it was ready (None: inline, or not yet)."""
+        return self.worker.startup_s if self.worker is not None else None
+
     def command(self, command: str, /, **args: Any) -> CommandReply:
         """Send one command (with its keyword arguments) to the core at the current simulated time."""
         reply = self.core.command(Command(name=command, args=args), self.t)
         self._collect_events()
         return reply
+
+    def close(self) -> None:
+        """End the render worker, if any (idempotent); the shell cannot step after this."""
+        self.closed = True
+        if self.worker is not None:
+            self.worker.close()
+
+    def __enter__(self) -> Lockstep:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _collect_events(self) -> None:
         for ev in self.core.drain_events():
@@ -216,8 +315,53 @@ class Lockstep:
 
     # ----------------------------------------------------------------------------------------------
 
+    def _rendered(self, item: Any, wait: str) -> Any:
+        """A captured frame: itself (inline) or the worker's answer to request ``item``, waited for."""
+        if self.worker is None:
+            return item
+        worker, cost = self.worker, self.timings
+        w = time.perf_counter()
+        with _worker_errors():
+            value = worker.result(item)
+        cost[wait] += time.perf_counter() - w
+        cost["worker_camera_render"] = worker.render_s["camera"]
+        cost["worker_bmode_render"] = worker.render_s["bmode"]
+        return value
+
+    def _capture(self, t: float) -> None:
+        """Snapshot (process) or render (inline) the frames whose capture instant has come."""
+        twin, cost, clock, eps = self.twin, self.timings, time.perf_counter, 1e-9
+        camera_due = t + eps >= self._next_camera
+        bmode_due = t + eps >= self._next_bmode
+        if not (camera_due or bmode_due):
+            return
+        w0 = clock()
+        worker = self.worker
+        snap = twin.snapshot() if worker is not None else None
+        if camera_due:
+            with _worker_errors():
+                item = worker.submit("camera", snap) if worker is not None else twin.camera_frames()
+            self._pending_camera.append((t + self.cfg.perception_latency_s, item))
+            self._next_camera += 1.0 / twin.camera_hz
+            if worker is None:
+                w1 = clock()
+                cost["camera_render"] += w1 - w0
+                w0 = w1
+        if bmode_due:
+            truth_tilt = twin.truth().tilt_rad
+            with _worker_errors():
+                item = worker.submit("bmode", snap) if worker is not None else twin.bmode()
+            self._pending_bmode.append((t + self.cfg.bmode_latency_s, truth_tilt, item))
+            self._next_bmode += 1.0 / twin.bmode_hz
+            if worker is None:
+                cost["bmode_render"] += clock() - w0
+        if worker is not None:
+            cost["render_submit"] += clock() - w0
+
     def step(self) -> None:
         """One control period: deliver due sensor data, run the core, advance the twin by one period."""
+        if self.closed:
+            raise LockstepError("this lockstep shell is closed: build a new one to step on")
         twin, core, cost = self.twin, self.core, self.timings
         clock = time.perf_counter
         t = float(twin.t)
@@ -226,16 +370,11 @@ class Lockstep:
         if t + eps >= self._next_robot:
             core.on_robot_state(twin.robot_state(), t)
             self._next_robot += 1.0 / twin.robot_hz
-        w1 = clock()
-        cost["robot_state"] += w1 - w0
-        if t + eps >= self._next_camera:
-            self._pending.append((t + self.cfg.perception_latency_s, twin.camera_frames()))
-            self._next_camera += 1.0 / twin.camera_hz
-            w2 = clock()
-            cost["camera_render"] += w2 - w1
-            w1 = w2
-        while self._pending and self._pending[0][0] <= t + eps:
-            _, frames = self._pending.popleft()
+        cost["robot_state"] += clock() - w0
+        self._capture(t)
+        while self._pending_camera and self._pending_camera[0][0] <= t + eps:
+            frames = self._rendered(self._pending_camera.popleft()[1], "camera_wait")
+            w1 = clock()
             for frame in frames:
                 core.on_rgbd(frame, t)
             est = core.perceive(t)
@@ -244,14 +383,12 @@ class Lockstep:
                 self._surfaces.append(
                     [est.stamp_s, float(est.valid), est.rmse_m, est.n_inliers, est.compute_s]
                 )
-            w2 = clock()
-            cost["perceive"] += w2 - w1
-            w1 = w2
-        if t + eps >= self._next_bmode:
-            core.on_bmode(twin.bmode(), t)
-            self._next_bmode += 1.0 / twin.bmode_hz
-            w2 = clock()
-            cost["bmode_render"] += w2 - w1
+            cost["perceive"] += clock() - w1
+        while self._pending_bmode and self._pending_bmode[0][0] <= t + eps:
+            _, truth_tilt, item = self._pending_bmode.popleft()
+            frame = self._rendered(item, "bmode_wait")
+            w1 = clock()
+            core.on_bmode(frame, t)
             sc = core.score(t)
             if sc is not None:
                 self.last_score = sc
@@ -264,11 +401,11 @@ class Lockstep:
                         sc.score,
                         sc.intensity,
                         sc.sweep_id,
-                        twin.truth().tilt_rad,
+                        truth_tilt,
                     ]
                 )
-            w1 = clock()
-            cost["score"] += w1 - w2
+            cost["score"] += clock() - w1
+        w1 = clock()
         cmd = core.control_step(t)
         self.last_command = cmd
         self._dq = np.asarray(cmd.dq, dtype=np.float64)

@@ -168,8 +168,10 @@ def score_s4c(img: np.ndarray, roi: np.ndarray, alpha: float = 0.5) -> ScoreResu
     if boundary.any():
         gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
-        magnitude = cv2.magnitude(gx, gy)
-        s_boundary = min(1.0, float(magnitude[boundary].mean(dtype=np.float64)) / SOBEL_FULL_STEP)
+        # the gradients are whole numbers; the magnitude in float64 on the boundary pixels only is
+        # exact to rounding and does not depend on how a library vectorises over its buffer
+        bx, by = gx[boundary].astype(np.float64), gy[boundary].astype(np.float64)
+        s_boundary = min(1.0, float(np.sqrt(bx * bx + by * by).mean()) / SOBEL_FULL_STEP)
     else:
         s_boundary = 0.0
     contrast = otsu / 255.0

@@ -39,9 +39,7 @@ def test_repeatable_for_a_seed(tmp_path):
     ra, rb, rc = a.recording(), b.recording(), c.recording()
     for name in CHANNELS:
         np.testing.assert_array_equal(ra[name], rb[name], err_msg=name)
-    # eq. 11 averages a float32 Sobel image, whose low bits depend on memory alignment: equal to float32 precision
-    np.testing.assert_array_equal(np.delete(ra.scores, 4, axis=1), np.delete(rb.scores, 4, axis=1))
-    np.testing.assert_allclose(ra.scores[:, 4], rb.scores[:, 4], rtol=1e-6, atol=0)
+    np.testing.assert_array_equal(ra.scores, rb.scores)
     np.testing.assert_array_equal(
         ra.surfaces[:, :4], rb.surfaces[:, :4]
     )  # compute times differ, results do not
@@ -56,11 +54,11 @@ def test_rates_and_recording(tmp_path):
     assert ls.steps == 500 and ls.t == pytest.approx(0.5)
     assert len(rec["t"]) == 250 and rec["truth_normal"].shape == (250, 3)
     assert len(rec.surfaces) == 15  # 30 Hz cameras
-    assert len(rec.scores) == 13  # 25 Hz B-mode, the first at t = 0
+    assert len(rec.scores) == 12  # 25 Hz B-mode from t = 0, each scored 20 ms later (0.48 s: due at 0.50 s)
     assert np.all(rec.surfaces[:, 1] == 1.0)  # every pair fitted
     assert rec.state_names()[-1] == "idle"
     assert rec.window(0.1, 0.2).sum() == 50
-    assert set(ls.timings) >= {"control_step", "camera_render", "twin_step"}
+    assert set(ls.timings) >= {"control_step", "camera_render", "bmode_render", "twin_step"}
     path = tmp_path / "run.npz"
     rec.save(str(path))
     assert np.load(path)["t"].shape == (250,)

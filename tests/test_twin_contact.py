@@ -112,3 +112,22 @@ def test_robot_state_wrench_says_pressing_is_positive_fz() -> None:
         + [(tw.step(0.001, None), tw.robot_state().wrench_p[2])[1] for _ in range(500)]
     )
     assert fz == pytest.approx(tw.truth().force_n, abs=0.05) and fz > 3.0
+
+
+def test_an_evaluation_without_dt_neither_uses_nor_disturbs_the_velocity() -> None:
+    tissue = Tissue(stiffness_n_per_m=800.0, damping_n_s_per_m=40.0, friction_coefficient=0.3)
+    skin = SkinShape("ellipsoid", semi_axes_m=(0.16, 0.28, 0.11))
+    R = np.diag([1.0, -1.0, -1.0])
+    poses = [transform(R, np.array([0.001 * k, 0.0, -0.004 - 0.0005 * k])) for k in range(3)]
+    plain, probed = (ContactModel(tissue, face_points(0.056, 0.018, 0.05, (7, 3))) for _ in range(2))
+    for T in poses[:2]:
+        plain.evaluate(skin, T, 0.001)
+        probed.evaluate(skin, T, 0.001)
+    static = probed.evaluate(skin, transform(R, np.array([0.02, 0.01, -0.006])), None)
+    moving = plain.evaluate(skin, poses[2], 0.001)
+    assert np.array_equal(probed.evaluate(skin, poses[2], 0.001).wrench_p, moving.wrench_p)
+    assert static.in_contact  # the probing evaluation did touch
+    # damping: pressing in feels more than holding still at the same depth
+    held = ContactModel(tissue, face_points(0.056, 0.018, 0.05, (7, 3)))
+    held.evaluate(skin, poses[2], 0.001)
+    assert moving.normal_force_n > held.evaluate(skin, poses[2], 0.001).normal_force_n

@@ -76,3 +76,37 @@ def test_no_respiration_keeps_the_body_still_and_variability_is_seeded() -> None
     assert math.isclose(
         Twin(load_scenario("abdomen", ["respiration.variability=0.0"])).patient.breathing.level(2.0), 1.0
     )
+
+
+def test_body_pose_read_outs_follow_the_clock_and_are_copies() -> None:
+    from drivers.twin.contact import truth_angles
+
+    tw = Twin(load_scenario("abdomen", ["respiration.rate_bpm=15"]))
+    tw.place_probe(standoff_m=-0.004, tilt_rad=0.1)
+    poses = []
+    for _ in range(3):
+        tw.step(0.25, None)
+        c, s, lift = tw.patient.breathing.pose(tw.t)
+        expected = tw.patient.T_b_body0 @ np.array(  # the respiration motion, written out
+            [[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, lift], [0, 0, 0, 1.0]]
+        )
+        T = tw.T_b_body()
+        assert T == pytest.approx(expected, rel=0.0, abs=1e-15)
+        T[:] = 0.0  # a copy: the twin's own pose is untouched
+        snap = tw.snapshot()
+        assert np.array_equal(snap.T_b_body, tw.T_b_body()) and snap.t == tw.t
+        snap.T_b_p[:] = 0.0
+        assert np.array_equal(tw.snapshot().T_b_body, tw.T_b_body()) and tw.T_b_p.any()
+        poses.append(tw.T_b_body())
+        # the truth is the numpy foot point of the tip and the angles of contact.truth_angles
+        T_body_p = np.linalg.inv(poses[-1]) @ tw.T_b_p
+        assert tw.T_body_p() == pytest.approx(T_body_p, rel=0.0, abs=1e-12)
+        X, N, _ = tw.patient.skin_body.foot(T_body_p[:3, 3][None], iterations=4)
+        tr = tw.truth()
+        assert tr.normal_b == pytest.approx(poses[-1][:3, :3] @ N[0], rel=0.0, abs=1e-12)
+        assert tr.contact_b == pytest.approx(poses[-1][:3, :3] @ X[0] + poses[-1][:3, 3], rel=0.0, abs=1e-12)
+        assert (tr.tilt_rad, tr.inplane_rad) == pytest.approx(
+            truth_angles(tw.T_b_p[:3, :3], tr.normal_b), rel=0.0, abs=1e-12
+        )
+        assert tr.in_contact and tr.force_n > 0.5
+    assert not np.array_equal(poses[0], poses[1]) and not np.array_equal(poses[1], poses[2])  # it breathes

@@ -12,6 +12,26 @@ from dataclasses import dataclass
 import eigenpy  # Eigen's decompositions; installed with pinocchio, whose bindings it is
 import numpy as np
 
+from backend.control.kernels import (
+    LIM_DDQ_BRAKE,
+    LIM_DQ_MAX,
+    LIM_Q_FREE_HI,
+    LIM_Q_FREE_LO,
+    LIM_Q_MAX,
+    LIM_Q_MIN,
+    OUT_DQ,
+    OUT_HI,
+    OUT_LO,
+    OUT_SIGMA_MIN,
+    OUT_SIZE,
+    SC_DAMPING_MAX,
+    SC_SIGMA_THRESHOLD,
+    SC_SLOW_ZONE,
+    SC_STOP_MARGIN,
+    damped_solve_into,
+    rate_limit_into,
+    solve_into,
+)
 from backend.control.vectors import all_set, any_set
 
 
@@ -37,17 +57,15 @@ def damped_solve(
     left singular vectors). That is several times cheaper than an SVD and gives the same J† x to
     rounding; σ_min = √(max(λ_min(J Jᵀ), 0)) is exact to about √ε·σ_max ≈ 1e-8 (so it reads ~1e-8 rather
     than ~1e-16 at an exact singularity, where the damping is at its maximum either way).
+    One compiled call (:func:`backend.control.kernels.damped_solve_into`); J and x are used as float64
+    C-contiguous arrays (converted if they are not).
     """
-    wide = J.shape[1] >= J.shape[0]
-    es = eigenpy.SelfAdjointEigenSolver(J @ J.T if wide else J.T @ J)
-    w = es.eigenvalues()  # ascending; a view into ``es`` (used only while ``es`` lives, in this call)
-    V = es.eigenvectors()
-    ws = w.tolist()
-    sigma_min = math.sqrt(max(ws[0], 0.0))
-    lam = adaptive_damping(sigma_min, threshold, damping_max)
-    d = w + lam * lam if lam > 0.0 else w
-    y = J.T @ (V @ ((x @ V) / d)) if wide else V @ (((J.T @ x) @ V) / d)
-    return y, sigma_min, lam, math.sqrt(max(math.prod(ws), 0.0))
+    y = np.empty(J.shape[1])
+    try:
+        sigma_min, lam, manip = damped_solve_into(J, x, threshold, damping_max, y)
+    except TypeError:  # not float64 C-contiguous (or not arrays): the kernel takes exactly that
+        sigma_min, lam, manip = damped_solve_into(_f64(J), _f64(x), float(threshold), float(damping_max), y)
+    return y, sigma_min, lam, manip
 
 
 def damped_pinv(J: np.ndarray, damping: float) -> np.ndarray:
@@ -106,14 +124,19 @@ def rate_limit(
 ) -> tuple[np.ndarray, float]:
     """Limit the change from dq_prev to dq to ddq_max·dt per joint by scaling the whole change vector.
 
-    Returns (dq_prev + s (dq - dq_prev), s in [0, 1]).
+    Returns (dq_prev + s (dq - dq_prev), s in [0, 1]); a change within the limit (up to a relative 1e-9
+    of rounding) returns ``dq`` itself and s = 1. One compiled call
+    (:func:`backend.control.kernels.rate_limit_into`) on float64 C-contiguous arrays (converted if they
+    are not).
     """
-    step = dq - dq_prev
-    use = float((np.abs(step) / (ddq_max * dt)).max())  # the largest change as a fraction of its room
-    if not use > 1.0 + 1e-9:  # a change already at the limit (up to rounding) passes unchanged
+    out = np.empty(len(dq))
+    try:
+        s = rate_limit_into(dq, dq_prev, ddq_max, dt, out)
+    except TypeError:  # not float64 C-contiguous (or not arrays): the kernel takes exactly that
+        s = rate_limit_into(_f64(dq), _f64(dq_prev), _f64(ddq_max), float(dt), out)
+    if s == 1.0:
         return dq, 1.0
-    s = 1.0 / use
-    return dq_prev + s * step, s
+    return out, s
 
 
 def position_velocity_bounds(
@@ -142,6 +165,11 @@ def position_velocity_bounds(
 def _frozen(a: np.ndarray) -> np.ndarray:
     a.flags.writeable = False
     return a
+
+
+def _f64(a: np.ndarray) -> np.ndarray:
+    """``a`` as a float64 C-contiguous array (the kernels' argument type); ``a`` itself when it is one."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,6 +237,18 @@ class TwistMapper:
         self._lo_free = _frozen(-self.dq_max)
         self._hi_free = _frozen(self.dq_max.copy())
         self._no_lock = _frozen(np.zeros(7, dtype=bool))
+        limits = np.empty((6, 7))
+        limits[LIM_Q_MIN], limits[LIM_Q_MAX], limits[LIM_DQ_MAX] = self.q_min, self.q_max, self.dq_max
+        limits[LIM_DDQ_BRAKE], limits[LIM_Q_FREE_LO], limits[LIM_Q_FREE_HI] = (
+            self.ddq_brake,
+            self._q_free_lo,
+            self._q_free_hi,
+        )
+        self._limits = _frozen(limits)
+        scalars = np.empty(4)
+        scalars[SC_STOP_MARGIN], scalars[SC_SLOW_ZONE] = self.stop_margin, self.slow_zone
+        scalars[SC_SIGMA_THRESHOLD], scalars[SC_DAMPING_MAX] = self.sigma_threshold, self.damping_max
+        self._scalars = _frozen(scalars)
 
     def bounds(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi) joint velocity bounds (7,) at q, rad/s (read-only arrays)."""
@@ -219,30 +259,30 @@ class TwistMapper:
         )
 
     def solve(self, q: np.ndarray, J: np.ndarray, twist: np.ndarray) -> Mapped:
-        """Joint velocities (7,) rad/s for the tip twist (6,) at joint positions q (7,) with Jacobian J (6, 7)."""
-        dq, sigma_min, damping, manipulability = damped_solve(
-            J, twist, self.sigma_threshold, self.damping_max
+        """Joint velocities (7,) rad/s for the tip twist (6,) at joint positions q (7,) with Jacobian J (6, 7).
+
+        One compiled call (:func:`backend.control.kernels.solve_into`) on float64 C-contiguous arrays
+        (converted if they are not). Far from every limit ``lo``, ``hi`` and ``locked`` are shared
+        read-only arrays; otherwise they are new arrays of this result.
+        """
+        out = np.empty(OUT_SIZE)
+        locked = np.empty(7, dtype=np.bool_)
+        try:
+            solve_into(q, J, twist, self._limits, self._scalars, out, locked)
+        except TypeError:  # not float64 C-contiguous (or not arrays): the kernel takes exactly that
+            solve_into(_f64(q), _f64(J), _f64(twist), self._limits, self._scalars, out, locked)
+        sigma_min, damping, manipulability, scale, free = out[OUT_SIGMA_MIN:].tolist()
+        if free:
+            return Mapped(
+                out[OUT_DQ],
+                sigma_min,
+                damping,
+                manipulability,
+                self._no_lock,
+                scale,
+                self._lo_free,
+                self._hi_free,
+            )
+        return Mapped(
+            out[OUT_DQ], sigma_min, damping, manipulability, locked, scale, out[OUT_LO], out[OUT_HI]
         )
-        lo, hi = self.bounds(q)
-        locked = self._no_lock
-        lam = damping
-        if lo is not self._lo_free:  # near a limit: lock the joints the solution drives through their bound
-            locked = np.zeros(7, dtype=bool)
-            limited = (hi < self.dq_max) | (lo > -self.dq_max)
-            fixed = np.zeros(7)
-            for _ in range(6):
-                over = np.maximum(dq - hi, lo - dq)
-                viol = limited & ~locked & (over > 1e-12)
-                if not any_set(viol):
-                    break
-                i = int(np.argmax(np.where(viol, over, -np.inf)))
-                locked[i] = True
-                fixed[i] = min(hi[i], max(lo[i], dq[i]))
-                free = ~locked
-                Jf = J[:, free]
-                rest = twist - J[:, locked] @ fixed[locked]
-                dq = fixed.copy()
-                dq[free], _, lam, _ = damped_solve(Jf, rest, self.sigma_threshold, self.damping_max)
-        dq, s_v = saturate_joint_velocity(dq, self.dq_max)
-        dq, s_b = scale_into_bounds(dq, lo, hi)
-        return Mapped(dq, sigma_min, max(damping, lam), manipulability, locked, s_v * s_b, lo, hi)

@@ -52,21 +52,32 @@ curvature to check; its offsets assume the patch is flat.
 
 ``"nearest"`` is the paper's naive baseline: the plane through the ``k_nearest`` input points nearest
 the tip (their least-variance principal axis), turned to the ``view_dir`` side.
+
+The numeric core of ``"quadric"`` and ``"plane"`` (everything after the argument checks) is one call of
+a compiled kernel, :func:`backend.perception.kernels.fit_height_field`; this module checks the input,
+raises its refusals and builds the :class:`SurfaceFit`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from backend.perception.errors import DegenerateGeometry, InvalidInput, NonFiniteInput, TooFewPoints
+from backend.perception import kernels
+from backend.perception.errors import (
+    DegenerateGeometry,
+    InvalidInput,
+    NonFiniteInput,
+    PerceptionError,
+    TooFewPoints,
+)
 
 MODELS: tuple[str, ...] = ("quadric", "plane", "nearest")
 
-_MAD_TO_SIGMA = 1.4826  # median absolute deviation of a standard normal is 1/1.4826
 MAX_GROUP = 255  # largest accepted group label (groups are small source indices, e.g. cameras)
 OWN_OFFSET_FRACTION = 0.05  # a group needs this fraction of the patch points (and min_points / 2) ...
 # ... for an offset of its own
@@ -171,6 +182,31 @@ class FitOptions:
         for name in ("robust", "kernel"):
             if not isinstance(getattr(self, name), bool):
                 raise InvalidInput(f"fit option {name} must be true or false, got {getattr(self, name)!r}")
+
+    @functools.cached_property
+    def _vector(self) -> np.ndarray:
+        """These options as the compiled fit's option vector (:func:`kernels.options_vector`)."""
+        return kernels.options_vector(
+            patch_radius_m=self.patch_radius_m,
+            slab_m=self.slab_m,
+            robust=self.robust,
+            max_iter=self.max_iter,
+            tukey_c=self.tukey_c,
+            min_scale_m=self.min_scale_m,
+            kernel=self.kernel,
+            refine_angle_rad=self.refine_angle_rad,
+            min_points=self.min_points,
+            min_spread_m=self.min_spread_m,
+            max_condition=self.max_condition,
+            max_rmse_m=self.max_rmse_m,
+            min_inlier_fraction=self.min_inlier_fraction,
+            max_view_angle_rad=self.max_view_angle_rad,
+            max_tip_outside=self.max_tip_outside,
+            max_extrapolated_turn_rad=self.max_extrapolated_turn_rad,
+            max_abs_m=self.max_abs_m,
+            max_offset_misfit_m=self.max_offset_misfit_m,
+            own_offset_fraction=OWN_OFFSET_FRACTION,
+        )
 
 
 _OPTION_NAMES = tuple(f.name for f in dataclasses.fields(FitOptions))
@@ -291,15 +327,20 @@ def _check_read(D: np.ndarray, max_abs_m: float, n_in: int) -> None:
     """Refuse NaN, infinity or coordinates beyond ``max_abs_m`` among the points read, D (3, n)."""
     lo, hi = float(D.min()), float(D.max())  # NaN propagates through both
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        bad = int((~np.isfinite(D).all(axis=0)).sum())
-        raise NonFiniteInput(
-            f"{bad} of the {D.shape[1]} points read (of {n_in}) have NaN or infinite coordinates; all must be finite"
-        )
+        raise _non_finite(int((~np.isfinite(D).all(axis=0)).sum()), D.shape[1], n_in)
     big = max(-lo, hi)
     if big > max_abs_m:
-        raise NonFiniteInput(
-            f"a coordinate of {big:.3g} m exceeds max_abs_m = {max_abs_m:g} m; expected metres"
-        )
+        raise _too_large(big, max_abs_m)
+
+
+def _non_finite(bad: int, n_read: int, n_in: int) -> NonFiniteInput:
+    return NonFiniteInput(
+        f"{bad} of the {n_read} points read (of {n_in}) have NaN or infinite coordinates; all must be finite"
+    )
+
+
+def _too_large(big: float, max_abs_m: float) -> NonFiniteInput:
+    return NonFiniteInput(f"a coordinate of {big:.3g} m exceeds max_abs_m = {max_abs_m:g} m; expected metres")
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -313,7 +354,7 @@ def _frame(x: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def _as_vector(name: str, value: object, max_abs_m: float) -> np.ndarray:
     try:
-        v = np.asarray(value, dtype=np.float64)
+        v = np.array(value, dtype=np.float64)  # a contiguous copy (the compiled fit takes C order)
     except (TypeError, ValueError):
         raise InvalidInput(f"{name} must be a (3,) numeric vector, got {value!r}") from None
     if v.shape != (3,):
@@ -329,11 +370,11 @@ def _as_vector(name: str, value: object, max_abs_m: float) -> np.ndarray:
 def _as_direction(view_dir: object) -> np.ndarray:
     if view_dir is None:
         return np.array([0.0, 0.0, 1.0])
-    v = _as_vector("view_dir", view_dir, math.inf)
-    n = math.sqrt(float(v @ v))
+    x, y, z = _as_vector("view_dir", view_dir, math.inf).tolist()
+    n = math.sqrt(x * x + y * y + z * z)
     if not n > 1e-12:
-        raise InvalidInput(f"view_dir {v.tolist()} has no direction; give a nonzero vector out of the body")
-    return v / n
+        raise InvalidInput(f"view_dir {[x, y, z]} has no direction; give a nonzero vector out of the body")
+    return np.array([x / n, y / n, z / n])
 
 
 def _as_groups(groups: object, n: int) -> np.ndarray:
@@ -372,8 +413,8 @@ def fit_surface(
     """Fit the local surface at the probe tip and return its outward normal.
 
     Args:
-        points_b: (N, 3) points in {b}, metres (any float dtype; Fortran order, as :func:`fuse`
-            returns, is read fastest).
+        points_b: (N, 3) points in {b}, metres (any float dtype and memory order; float64 points
+            are read in place, others converted after the point budget's stride).
         tip_b: (3,) probe tip in {b}, metres.
         model: "quadric" (eq. 3 in a local frame, robust), "plane" (first-order, same machinery) or
             "nearest" (plane through the tip's k nearest points, the paper's naive baseline).
@@ -464,307 +505,120 @@ def _fit_nearest(P: np.ndarray, tip: np.ndarray, view: np.ndarray, o: FitOptions
 
 def _check_view(cos_view: float, o: FitOptions, what: str) -> None:
     if cos_view < math.cos(o.max_view_angle_rad):
-        angle = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
-        raise DegenerateGeometry(
-            f"{what} is seen edge-on: its normal is {angle:.1f}° from view_dir, more than "
-            f"max_view_angle_rad = {math.degrees(o.max_view_angle_rad):.1f}°"
-        )
+        raise _edge_on(cos_view, o, what)
+
+
+def _edge_on(cos_view: float, o: FitOptions, what: str) -> DegenerateGeometry:
+    angle = math.degrees(math.acos(max(-1.0, min(1.0, cos_view))))
+    return DegenerateGeometry(
+        f"{what} is seen edge-on: its normal is {angle:.1f}° from view_dir, more than "
+        f"max_view_angle_rad = {math.degrees(o.max_view_angle_rad):.1f}°"
+    )
+
+
+_NO_GROUPS = np.zeros(0, np.int64)
 
 
 def _fit_height_field(
     P: np.ndarray, tip: np.ndarray, view: np.ndarray, quadric: bool, o: FitOptions, groups: np.ndarray | None
 ) -> SurfaceFit:
+    """The "quadric" / "plane" fit (the algorithm of the module docstring) by one call of the compiled
+    :func:`kernels.fit_height_field` on the points read: P (N, 3), tip and view (3,) in {b}."""
     n_in = len(P)
     if n_in < o.min_points:
         raise TooFewPoints(f"{n_in} points; the fit needs min_points = {o.min_points}")
     step = -(-n_in // o.max_points)
-    D = np.array(P.T[:, ::step], dtype=np.float64)  # (3, n) copy, then relative to the tip
-    _check_read(D, o.max_abs_m, n_in)
-    D -= tip[:, None]
-    g = None if groups is None else groups[::step]
-    R_bl = _first_frame(D, view, o)
-    patch = _Patch(D, R_bl, quadric, o, g)
-    tukey = patch.irls(patch.plane_weights() if o.robust else None, 1 + o.max_iter if o.robust else 1)
-    if quadric and len(patch.own) and patch.kappa() ** 3 * o.patch_radius_m**4 / 8 > o.max_offset_misfit_m:
-        g = None  # too curved for offsets to be told from the shape: one sheet
-        patch = _Patch(D, R_bl, quadric, o, g)
-        tukey = patch.irls(patch.plane_weights() if o.robust else None, 1 + o.max_iter if o.robust else 1)
-    n = patch.normal_b()
-    if o.refine_angle_rad < math.pi and float(n @ R_bl[:, 2]) < math.cos(o.refine_angle_rad):
-        x = R_bl[:, 0] - (R_bl[:, 0] @ n) * n
-        R_bl = _frame(x / math.sqrt(float(x @ x)), n)
-        carried = np.zeros(D.shape[1])
-        if tukey is not None:
-            carried[patch.sel] = tukey
-        patch = _Patch(D, R_bl, quadric, o, g)
-        patch.irls(np.compress(patch.sel, carried) if tukey is not None else None, 2 if o.robust else 1)
-    return patch.result(tip, view)
+    D = P.T[:, ::step]  # (3, n) view of the points read
+    if D.dtype != np.float64 or not D.flags.writeable:  # the kernel takes writeable float64, any strides
+        D = D.astype(np.float64)
+    g = _NO_GROUPS if groups is None else np.ascontiguousarray(groups[::step], dtype=np.int64)
+    status, out = kernels.fit_height_field(D, tip, view, g, quadric, groups is not None, o._vector)
+    if status != kernels.OK:
+        raise _refusal(status, out, o, quadric, D.shape[1], n_in)
+    m, n_inl, solves, grouped = out[: kernels.OUT_COUNT].tolist()
+    offsets = {}
+    if grouped:
+        labels = np.flatnonzero(out[kernels.OUT_PRESENT :])
+        offsets = dict(zip(labels.tolist(), out[kernels.OUT_OFFSETS + labels].tolist()))
+    rmse, condition = out[kernels.OUT_RMSE : kernels.OUT_CONDITION + 1].tolist()
+    return SurfaceFit(
+        normal=out[kernels.OUT_NORMAL : kernels.OUT_NORMAL + 3],
+        coeffs=out[kernels.OUT_COEFFS : kernels.OUT_COEFFS + 6],
+        T_b_l=out[kernels.OUT_T : kernels.OUT_T + 16].reshape(4, 4),
+        rmse_m=rmse,
+        n_inliers=int(n_inl),
+        n_points=int(m),
+        condition=condition,
+        model="quadric" if quadric else "plane",
+        tip_on_surface_b=out[kernels.OUT_TIP : kernels.OUT_TIP + 3],
+        patch_radius_m=o.patch_radius_m,
+        iterations=int(solves),
+        group_offsets_m=offsets,
+    )
 
 
-def _first_frame(D: np.ndarray, view: np.ndarray, o: FitOptions) -> np.ndarray:
-    """(3, 3) columns x, y, z of the first local frame in {b}: principal axes of the points within
-    sqrt(patch_radius_m² + slab_m²) of the tip, z (least variance) turned to ``view`` (D is (3, n)
-    relative to the tip)."""
-    r2 = np.einsum("ij,ij->j", D, D)
-    Q = np.compress(r2 <= o.patch_radius_m**2 + o.slab_m**2, D, axis=1)
-    m = Q.shape[1]
-    if m < o.min_points:
-        raise TooFewPoints(
-            f"{m} points lie within {math.hypot(o.patch_radius_m, o.slab_m) * 100:.1f} cm of the tip "
-            f"(patch_radius_m = {o.patch_radius_m:g} m, slab_m = {o.slab_m:g} m); need min_points = {o.min_points}"
+def _refusal(
+    status: int, out: np.ndarray, o: FitOptions, quadric: bool, n_read: int, n_in: int
+) -> PerceptionError:
+    """The error of the compiled fit's refusal ``status`` with its numbers in ``out`` (see
+    :mod:`backend.perception.kernels`)."""
+    m, n_inl = int(out[kernels.OUT_POINTS]), int(out[kernels.OUT_INLIERS])
+    count, value, value2 = (
+        int(out[kernels.OUT_COUNT]),
+        float(out[kernels.OUT_VALUE]),
+        float(out[kernels.OUT_VALUE2]),
+    )
+    R = o.patch_radius_m
+    if status == kernels.NON_FINITE:
+        return _non_finite(count, n_read, n_in)
+    if status == kernels.TOO_LARGE:
+        return _too_large(value, o.max_abs_m)
+    if status == kernels.FEW_NEAR_TIP:
+        return TooFewPoints(
+            f"{count} points lie within {math.hypot(R, o.slab_m) * 100:.1f} cm of the tip "
+            f"(patch_radius_m = {R:g} m, slab_m = {o.slab_m:g} m); need min_points = {o.min_points}"
         )
-    Q -= Q.sum(axis=1, keepdims=True) * (1.0 / m)
-    evals, evecs = np.linalg.eigh(Q @ Q.T * (1.0 / m))
-    spread = math.sqrt(max(float(evals[1]), 0.0))
-    if spread < o.min_spread_m:
-        raise DegenerateGeometry(
-            f"the patch spans only {spread * 1e3:.3g} mm (std) along its second axis, less than "
+    if status == kernels.ON_A_LINE:
+        return DegenerateGeometry(
+            f"the patch spans only {value * 1e3:.3g} mm (std) along its second axis, less than "
             f"min_spread_m = {o.min_spread_m * 1e3:g} mm: the points lie on a line"
         )
-    z = evecs[:, 0]
-    cos_view = float(z @ view)
-    if cos_view < 0:
-        z, cos_view = -z, -cos_view
-    _check_view(cos_view, o, "the patch")
-    return _frame(evecs[:, 2], z)
-
-
-class _Patch:
-    """The patch in one local frame and its robust weighted fit.
-
-    ``X`` rows: the basis [1, u, v, u², uv, v²] ([1, u, v] for a plane) of the scaled coordinates
-    u = x_l/R, v = y_l/R of the points within the tangent radius and slab, then one 0/1 indicator row
-    per group with its own offset (``own``), then their scaled heights w = z_l/R (one product
-    X·diag(weights)·Xᵀ gives the normal matrix and its right-hand side); ``base``: kernel weights;
-    ``sel``: which points of D are in the patch; ``k`` basis functions, ``nu`` unknowns.
-    """
-
-    def __init__(
-        self, D: np.ndarray, R_bl: np.ndarray, quadric: bool, o: FitOptions, groups: np.ndarray | None
-    ) -> None:
-        R = o.patch_radius_m
-        M = R_bl.T * (1.0 / R)
-        k = 6 if quadric else 3
-        B = np.empty((k + 2, D.shape[1]))  # the basis rows, then w, then u² + v²
-        B[0] = 1.0
-        np.matmul(M[:2], D, out=B[1:3])
-        np.matmul(M[2], D, out=B[k])
-        if quadric:
-            np.multiply(B[1], B[1], out=B[3])
-            np.multiply(B[1], B[2], out=B[4])
-            np.multiply(B[2], B[2], out=B[5])
-            np.add(B[3], B[5], out=B[k + 1])
-        else:
-            np.einsum("ij,ij->j", B[1:3], B[1:3], out=B[k + 1])
-        sel = B[k + 1] <= 1.0
-        sel &= np.abs(B[k]) <= o.slab_m / R
-        self.sel = sel
-        C = np.compress(sel, B, axis=1)
-        self.m = m = C.shape[1]
-        if m < o.min_points:
-            raise TooFewPoints(
-                f"{m} points lie within patch_radius_m = {R:g} m of the tip in the tangent plane and "
-                f"slab_m = {o.slab_m:g} m of it; need min_points = {o.min_points}"
-            )
-        self.k, self.R_bl, self.quadric, self.o = k, R_bl, quadric, o
-        self.labels: np.ndarray | None = None
-        self.ref, self.own = 0, np.zeros(0, np.int64)
-        if groups is None:
-            self.X = C[: k + 1]
-        else:
-            self.X = self._with_offsets(C, np.compress(sel, groups))
-        self.nu = nu = len(self.X) - 1
-        self.w = C[k]
-        self._coef = np.zeros(nu + 1)  # [−β, 1]: coef @ X is the residual w − β·(basis, indicators)
-        self._coef[nu] = 1.0
-        if o.kernel:
-            base = np.subtract(1.0, C[k + 1])
-            base *= base
-            self.base: np.ndarray | None = base
-        else:
-            self.base = None
-        self.beta = np.zeros(nu)
-        self.r = self.w
-        self.M = np.eye(nu)
-        self.tukey: np.ndarray | None = None
-        self.iterations = 0
-
-    def _with_offsets(self, C: np.ndarray, labels: np.ndarray) -> np.ndarray:
-        """The rows of X for the patch C (k + 2, m) of points labelled ``labels`` (m,): the basis, an
-        indicator row for each group with its own offset, then w; sets ``labels``, ``ref`` and ``own``."""
-        k, o = self.k, self.o
-        counts = np.bincount(labels)
-        self.labels, self.ref = labels, int(np.argmax(counts))
-        need = max(o.min_points / 2, OWN_OFFSET_FRACTION * self.m)
-        own = np.flatnonzero(counts >= need)
-        self.own = own = own[own != self.ref]
-        X = np.empty((k + len(own) + 1, self.m))
-        X[:k] = C[:k]
-        for j, label in enumerate(own.tolist()):
-            np.equal(labels, label, out=X[k + j])
-        X[-1] = C[k]
-        return X
-
-    def plane_weights(self) -> np.ndarray:
-        """The robust start: Tukey weights, with a loose constant (3 × tukey_c), of the heights about their
-        median. The frame's plane cannot bend toward a one-sided outlier cluster the way a first
-        least-squares quadric can, and the loose cut keeps the points a curved surface lifts off it."""
-        h = self.m // 2
-        self.r = self.w - float(np.partition(self.w, h)[h])
-        return self._tukey(3.0)
-
-    def _tukey(self, loosen: float = 1.0) -> np.ndarray:
-        t = self.r * (1.0 / (loosen * self.o.tukey_c * self._scale()))
-        np.square(t, out=t)
-        np.subtract(1.0, t, out=t)
-        np.maximum(t, 0.0, out=t)
-        np.square(t, out=t)
-        return t
-
-    def _scale(self) -> float:
-        """Robust residual scale: 1.4826 × the (upper) median absolute residual, floored at min_scale_m."""
-        h = self.m // 2
-        floor = self.o.min_scale_m / self.o.patch_radius_m
-        return max(_MAD_TO_SIGMA * float(np.partition(np.abs(self.r), h)[h]), floor)
-
-    def irls(self, tukey: np.ndarray | None, solves: int) -> np.ndarray | None:
-        """``solves`` weighted solves starting from the robust weights ``tukey`` (m,) (None: all 1);
-        return (and keep) the robust weights of the final residuals (None when not robust)."""
-        nu = self.nu
-        for it in range(solves):
-            if tukey is None:
-                wts = self.base
-            else:
-                wts = tukey if self.base is None else self.base * tukey
-            G = (self.X if wts is None else self.X * wts) @ self.X.T  # [[M, rhs], [rhsᵀ, ·]]
-            M = G[:nu, :nu]
-            try:
-                beta = np.linalg.solve(M, G[:nu, nu])
-            except np.linalg.LinAlgError:
-                raise DegenerateGeometry(
-                    f"the {self.m} patch points do not determine a {'quadric' if self.quadric else 'plane'} "
-                    "(singular normal equations): they cluster or lie on a line"
-                ) from None
-            self.beta, self.M, self.iterations = beta, M, it + 1
-            np.negative(beta, out=self._coef[:nu])
-            self.r = self._coef @ self.X
-            if not self.o.robust:
-                return None
-            tukey = self._tukey()
-        self.tukey = tukey
-        return tukey
-
-    def _check_support(self) -> None:
-        """Refuse to extrapolate the normal of a curved surface to a tip outside the data.
-
-        When the tip lies far outside the inliers (Mahalanobis distance of the tip from their centroid in
-        the tangent plane above max_tip_outside) and the surface turns, between that centroid and the tip,
-        by more than max_extrapolated_turn_rad (largest principal curvature × distance), the normal at the
-        tip is an extrapolation of the model, not a measurement: a quadric cannot follow a strongly curved
-        limb far beyond the part the cameras see.
-        """
-        o = self.o
-        inl = self.X[:6] @ (self.tukey > 0.0) if o.robust else self.X[:6].sum(axis=1)
-        n, su, sv, suu, suv, svv = (float(x) for x in inl)
-        cu, cv = su / n, sv / n
-        a, b, d = suu / n - cu * cu, suv / n - cu * cv, svv / n - cv * cv
-        det = a * d - b * b
-        mahal = (
-            math.sqrt(max((d * cu * cu - 2 * b * cu * cv + a * cv * cv) / det, 0.0)) if det > 0 else math.inf
+    if status == kernels.PATCH_EDGE_ON:
+        return _edge_on(value, o, "the patch")
+    if status == kernels.FEW_IN_PATCH:
+        return TooFewPoints(
+            f"{m} points lie within patch_radius_m = {R:g} m of the tip in the tangent plane and "
+            f"slab_m = {o.slab_m:g} m of it; need min_points = {o.min_points}"
         )
-        if mahal <= o.max_tip_outside:
-            return
-        R = o.patch_radius_m
-        turn = self.kappa() * math.hypot(cu, cv) * R
-        if turn > o.max_extrapolated_turn_rad:
-            raise DegenerateGeometry(
-                f"the tip lies outside the seen surface (Mahalanobis distance {mahal:.1f} > max_tip_outside = "
-                f"{o.max_tip_outside:g}) and the surface turns by {math.degrees(turn):.0f}° between the data and "
-                f"the tip (> max_extrapolated_turn_rad = {math.degrees(o.max_extrapolated_turn_rad):.0f}°): "
-                "the normal would be an extrapolation; is one camera's view blocked?"
-            )
-
-    def _group_offsets(self) -> tuple[dict[int, float], float]:
-        """(label → the group's sheet height (m) above the mean sheet, the mean sheet's height (m) above
-        the reference sheet): the mean is the final-weight average of the groups' sheets; ({}, 0) without
-        groups."""
-        if self.labels is None:
-            return {}, 0.0
-        d = np.zeros(int(self.labels.max()) + 1)
-        d[self.own] = self.beta[self.k :] * self.o.patch_radius_m
-        if self.tukey is not None:
-            wts = self.tukey if self.base is None else self.base * self.tukey
-        else:
-            wts = np.ones(self.m) if self.base is None else self.base
-        mean = float(np.bincount(self.labels, weights=wts, minlength=len(d)) @ d) / float(wts.sum())
-        present = np.flatnonzero(np.bincount(self.labels)).tolist()
-        return {label: float(d[label] - mean) for label in present}, mean
-
-    def kappa(self) -> float:
-        """Largest absolute principal curvature (1/m) of the fitted quadric at the tip (small slopes)."""
-        R = self.o.patch_radius_m
-        h11, h12, h22 = 2 * self.beta[3] / R, self.beta[4] / R, 2 * self.beta[5] / R  # height Hessian, 1/m
-        return abs((h11 + h22) / 2) + math.hypot((h11 - h22) / 2, h12)
-
-    def normal_b(self) -> np.ndarray:
-        """(3,) unit normal at the tip in {b} (eq. 5 in the local frame)."""
-        g1, g2 = -float(self.beta[1]), -float(self.beta[2])
-        f = 1.0 / math.sqrt(g1 * g1 + g2 * g2 + 1.0)
-        return self.R_bl @ np.array([g1 * f, g2 * f, f])
-
-    def result(self, tip: np.ndarray, view: np.ndarray) -> SurfaceFit:
-        """The checked :class:`SurfaceFit` of the last solve (tip (3,) in {b})."""
-        o, m, R = self.o, self.m, self.o.patch_radius_m
-        if o.robust:  # inliers: the points with a nonzero final Tukey weight, |r| < tukey_c · scale
-            ri = np.compress(self.tukey > 0.0, self.r)
-            n_inl = len(ri)
-            rms = math.sqrt(float(ri @ ri) / n_inl) * R if n_inl else math.inf
-        else:
-            n_inl = m
-            rms = math.sqrt(float(self.r @ self.r) / m) * R
-        ev = np.linalg.eigvalsh(self.M)
-        condition = float(ev[-1] / ev[0]) if ev[0] > 0 else math.inf
-        if not condition <= o.max_condition:
-            raise DegenerateGeometry(
-                f"the patch's normal equations have condition number {condition:.3g} > max_condition = "
-                f"{o.max_condition:g}: the {m} points do not spread over the tangent plane"
-            )
-        if n_inl < o.min_points:
-            raise TooFewPoints(
-                f"only {n_inl} of {m} patch points are inliers; need min_points = {o.min_points}"
-            )
-        if n_inl < o.min_inlier_fraction * m:
-            raise DegenerateGeometry(
-                f"only {n_inl} of {m} patch points ({100 * n_inl / m:.0f} %) are inliers, fewer than "
-                f"min_inlier_fraction = {100 * o.min_inlier_fraction:.0f} %: not one smooth surface"
-            )
-        if rms > o.max_rmse_m:
-            raise DegenerateGeometry(
-                f"inlier rmse {rms * 1e3:.2f} mm exceeds max_rmse_m = {o.max_rmse_m * 1e3:g} mm: "
-                "the points do not lie on a smooth surface"
-            )
-        normal = self.normal_b()
-        _check_view(float(normal @ view), o, "the fitted surface")
-        if self.quadric:
-            self._check_support()
-        coeffs = np.zeros(6)
-        k = self.k  # metres from the scaled coefficients: z = R·w, x = R·u, y = R·v
-        coeffs[:k] = self.beta[:k] * np.array([R, 1.0, 1.0, 1.0 / R, 1.0 / R, 1.0 / R][:k])
-        offsets, mean = self._group_offsets()
-        coeffs[0] += mean  # the mean sheet (the reference sheet when there are no groups: mean 0)
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.R_bl, tip
-        return SurfaceFit(
-            normal=normal,
-            coeffs=coeffs,
-            T_b_l=T,
-            rmse_m=rms,
-            n_inliers=n_inl,
-            n_points=m,
-            condition=condition,
-            model="quadric" if self.quadric else "plane",
-            tip_on_surface_b=tip + coeffs[0] * self.R_bl[:, 2],
-            patch_radius_m=R,
-            iterations=self.iterations,
-            group_offsets_m=offsets,
+    if status == kernels.SINGULAR:
+        return DegenerateGeometry(
+            f"the {m} patch points do not determine a {'quadric' if quadric else 'plane'} "
+            "(singular normal equations): they cluster or lie on a line"
         )
+    if status == kernels.ILL_CONDITIONED:
+        return DegenerateGeometry(
+            f"the patch's normal equations have condition number {float(out[kernels.OUT_CONDITION]):.3g} > max_condition = "
+            f"{o.max_condition:g}: the {m} points do not spread over the tangent plane"
+        )
+    if status == kernels.FEW_INLIERS:
+        return TooFewPoints(f"only {n_inl} of {m} patch points are inliers; need min_points = {o.min_points}")
+    if status == kernels.LOW_INLIER_FRACTION:
+        return DegenerateGeometry(
+            f"only {n_inl} of {m} patch points ({100 * n_inl / m:.0f} %) are inliers, fewer than "
+            f"min_inlier_fraction = {100 * o.min_inlier_fraction:.0f} %: not one smooth surface"
+        )
+    if status == kernels.HIGH_RMSE:
+        return DegenerateGeometry(
+            f"inlier rmse {float(out[kernels.OUT_RMSE]) * 1e3:.2f} mm exceeds max_rmse_m = {o.max_rmse_m * 1e3:g} mm: "
+            "the points do not lie on a smooth surface"
+        )
+    if status == kernels.FIT_EDGE_ON:
+        return _edge_on(value, o, "the fitted surface")
+    if status == kernels.EXTRAPOLATION:
+        return DegenerateGeometry(
+            f"the tip lies outside the seen surface (Mahalanobis distance {value:.1f} > max_tip_outside = "
+            f"{o.max_tip_outside:g}) and the surface turns by {math.degrees(value2):.0f}° between the data and "
+            f"the tip (> max_extrapolated_turn_rad = {math.degrees(o.max_extrapolated_turn_rad):.0f}°): "
+            "the normal would be an extrapolation; is one camera's view blocked?"
+        )
+    raise AssertionError(f"unknown status {status} of the compiled fit")

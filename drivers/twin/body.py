@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.twin import geometry as g
+from drivers.twin import kernels
 from drivers.twin.scenario import Body, Placement, Respiration
 from drivers.twin.surface import SkinShape
 
@@ -26,6 +27,11 @@ class Breathing:
         self.cfg = cfg
         self._seed = seed
         self._cache: dict[int, float] = {}
+        # constant factors of level() and pose(), computed once (the same products as written out)
+        self._omega = math.pi * cfg.rate_bpm / 60.0  # rad/s of the sine's argument
+        self._power = 2 * cfg.exponent
+        self._tilt_rad = math.radians(cfg.tilt_deg)
+        self._lift_m = cfg.lift_mm * 1e-3
 
     def _amplitude(self, breath: int) -> float:
         """The amplitude factor of breath number ``breath`` (a pure function of the seed and the number)."""
@@ -48,33 +54,15 @@ class Breathing:
         """s(t) scaled by that breath's amplitude; 0 when respiration is off."""
         if not self.cfg.enabled:
             return 0.0
-        arg = math.pi * self.cfg.rate_bpm / 60.0 * t + self.cfg.phase_rad
+        arg = self._omega * t + self.cfg.phase_rad
         breath = math.floor(arg / math.pi)
-        return self._amplitude(breath) * math.sin(arg) ** (2 * self.cfg.exponent)
+        return self._amplitude(breath) * math.sin(arg) ** self._power
 
-    def motion(self, t: float) -> np.ndarray:
-        """(4, 4) ``T_body0_body(t)``: the lift along body z and the tilt about body x at time t."""
+    def pose(self, t: float) -> tuple[float, float, float]:
+        """(cos, sin) of the tilt about body x and the lift (m) along body z at time t (s)."""
         s = self.level(t)
-        a = math.radians(self.cfg.tilt_deg) * s
-        c, sn = math.cos(a), math.sin(a)
-        return np.array(
-            [
-                [1.0, 0.0, 0.0, 0.0],
-                [0.0, c, -sn, 0.0],
-                [0.0, sn, c, self.cfg.lift_mm * 1e-3 * s],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        )
-
-    def inverse_motion(self, t: float) -> np.ndarray:
-        """(4, 4) ``T_body_body0(t)``, the inverse of :meth:`motion`."""
-        s = self.level(t)
-        a = math.radians(self.cfg.tilt_deg) * s
-        c, sn = math.cos(a), math.sin(a)
-        lift = self.cfg.lift_mm * 1e-3 * s
-        return np.array(
-            [[1.0, 0.0, 0.0, 0.0], [0.0, c, sn, -sn * lift], [0.0, -sn, c, -c * lift], [0.0, 0.0, 0.0, 1.0]]
-        )
+        a = self._tilt_rad * s
+        return math.cos(a), math.sin(a), self._lift_m * s
 
 
 @dataclass(frozen=True)
@@ -120,6 +108,9 @@ class Patient:
         self.T_b_pt = g.transform(R_b_pt, p_b_pt)
         self.T_b_body0 = self.T_b_pt @ self.T_pt_body
         self.T_body0_b = g.inv(self.T_b_body0)
+        self._T_pt_body_c = np.ascontiguousarray(self.T_pt_body, dtype=np.float64)  # the kernel's operands
+        self._T_body0_b_c = np.ascontiguousarray(self.T_body0_b, dtype=np.float64)
+        self._T_b_body0_c = np.ascontiguousarray(self.T_b_body0, dtype=np.float64)
         self.skin_body = self.skin_pt.in_frame(self.T_pt_body)
         self.breathing = Breathing(respiration, seed)
         # the table plane n·x = d in {b}
@@ -133,12 +124,20 @@ class Patient:
         return self.breathing.cfg.enabled
 
     def T_b_body(self, t: float) -> np.ndarray:
-        """(4, 4) the body frame in {b} at simulated time t (s)."""
-        return self.T_b_body0 @ self.breathing.motion(t)
+        """(4, 4) the body frame in {b} at simulated time t (s): ``T_b_body0 · T_body0_body(t)`` in one
+        compiled call, ``T_body0_body(t)`` the respiration motion (:meth:`Breathing.pose`)."""
+        c, sn, lift = self.breathing.pose(t)
+        out = np.empty((4, 4))
+        kernels.breathing_motion(self._T_b_body0_c, c, sn, lift, out)
+        return out
 
     def T_pt_b(self, t: float) -> np.ndarray:
-        """(4, 4) {b} in the patient frame at simulated time t (s)."""
-        return self.T_pt_body @ self.breathing.inverse_motion(t) @ self.T_body0_b
+        """(4, 4) {b} in the patient frame at simulated time t (s): ``T_pt_body · T_body_body0(t) ·
+        T_body0_b`` in one compiled call, ``T_body_body0(t)`` the inverse of the respiration motion."""
+        c, sn, lift = self.breathing.pose(t)
+        out = np.empty((4, 4))
+        kernels.breathing_sandwich(self._T_pt_body_c, c, sn, lift, self._T_body0_b_c, out)
+        return out
 
     def scene(self, T_b_body: np.ndarray) -> SceneGeometry:
         """The camera-facing geometry for a body pose ``T_b_body`` (4, 4)."""
@@ -159,10 +158,6 @@ class Patient:
         """Whether a probe whose tip is at ``tip_pt`` (3,) in {pt} can touch the skin: over the
         footprint and within ``reach_m`` of the skin (first-order distance, never an overestimate
         for these convex shapes)."""
-        x, y, z = tip_pt.tolist()
-        if abs(x) > self.half_extent[0] + reach_m or abs(y) > self.half_extent[1] + reach_m:
-            return False
         ax, ay, az = self._alpha
-        f = ax * x * x + ay * y * y + az * z * z + z
-        grad = math.sqrt((2 * ax * x) ** 2 + (2 * ay * y) ** 2 + (2 * az * z + 1.0) ** 2)
-        return f / grad <= reach_m
+        hx, hy = self.half_extent
+        return kernels.may_touch(np.asarray(tip_pt, dtype=np.float64), ax, ay, az, hx, hy, reach_m)

@@ -17,10 +17,11 @@ gives fz > 0).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
+from drivers.twin import kernels
 from drivers.twin.scenario import Tissue
 from drivers.twin.surface import SkinShape
 
@@ -38,9 +39,8 @@ def face_points(
     return np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
 
 
-@dataclass(frozen=True)
-class ContactState:
-    """The contact at one instant.
+class ContactState(NamedTuple):
+    """The contact at one instant (immutable; a named tuple, which is cheap to build every step).
 
     wrench_p: (6,) [f; τ] the probe exerts on the body, N and N·m, in {p} about the tip.
     normal_force_n: sum of the normal (indentation) forces, N; in_contact: any face point touches;
@@ -57,83 +57,67 @@ NO_CONTACT = ContactState(np.zeros(6), 0.0, False, 0.0)
 
 
 class ContactModel:
-    """Evaluates the contact wrench from the probe pose in {pt}; keeps the previous face positions."""
+    """Evaluates the contact wrench from the probe pose in {pt}; keeps the previous face positions.
+
+    One call of :func:`drivers.twin.kernels.contact_wrench` per evaluation: face points to {pt},
+    signed distance and normal of each, the tissue law with damping and friction, the wrench sum.
+    """
 
     def __init__(self, tissue: Tissue, points_p: np.ndarray) -> None:
         self.cfg = tissue
-        self.points_p = np.asarray(points_p, dtype=float)
+        self.points_p = np.ascontiguousarray(points_p, dtype=np.float64)
+        if self.points_p.ndim != 2 or self.points_p.shape[1] != 3 or len(self.points_p) == 0:
+            raise ValueError(
+                f"points_p must be (M, 3) face points with M >= 1, got shape {self.points_p.shape}"
+            )
         m = len(self.points_p)
         self.weight = w = 1.0 / m
-        self._points_h = np.column_stack([self.points_p, np.ones(m)])  # (M, 4) homogeneous, in {p}
-        # (6, 3M): stacked per-point forces in {p} -> [Σ f; Σ r × f] about the tip
-        W = np.zeros((6, 3 * m))
-        for i, (x, y, z) in enumerate(self.points_p):
-            W[:3, 3 * i : 3 * i + 3] = np.eye(3)
-            W[3:, 3 * i : 3 * i + 3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
-        self._W = W
-
-        # the tissue law per sample point (each carries 1/M of it), as (M,) rows for cheap products
-        def row(value: float) -> np.ndarray:
-            return np.full(m, value)
-
-        self._k = row(tissue.stiffness_n_per_m * w)
-        self._k2 = row(tissue.stiffening_n_per_m2 * w)
-        self._c = row(tissue.damping_n_s_per_m * w)
-        self._cv = row(tissue.friction_viscous_n_s_per_m * w)
-        self._mu = row(tissue.friction_coefficient)
-        self._vs2 = row(tissue.friction_slip_speed_m_s**2)
-        self._zero = np.zeros(m)
-        self._prev: np.ndarray | None = None
+        # the tissue law per sample point (each carries 1/M of it), in the kernel's order
+        self._tissue = np.array(
+            [
+                tissue.stiffness_n_per_m * w,
+                tissue.stiffening_n_per_m2 * w,
+                tissue.damping_n_s_per_m * w,
+                tissue.friction_viscous_n_s_per_m * w,
+                tissue.friction_coefficient,
+                tissue.friction_slip_speed_m_s**2,
+            ]
+        )
+        self._prev = np.zeros((m, 3))  # the face points in {pt} at the last remembering call
+        self._have_prev = False
 
     def reset(self) -> None:
         """Forget the previous positions (after the probe was placed): the next velocity is zero."""
-        self._prev = None
+        self._have_prev = False
 
     def evaluate(self, skin: SkinShape, T_pt_p: np.ndarray, dt_s: float | None) -> ContactState:
         """Contact for probe pose ``T_pt_p`` (4, 4) in the patient frame of ``skin``.
 
         dt_s: time since the previous call (None: do not differentiate and do not remember).
         """
-        X = np.dot(self._points_h, T_pt_p.T)  # (M, 4) homogeneous face points in {pt}
-        prev = self._prev
+        if dt_s is None:
+            mode, inv_dt = kernels.EVALUATE, 0.0
+        elif self._have_prev and dt_s > 0.0:
+            mode, inv_dt = kernels.DIFFERENTIATE, 1.0 / dt_s
+        else:
+            mode, inv_dt = kernels.REMEMBER, 0.0
         if dt_s is not None:
-            self._prev = X
-        d, N = skin.distance(X)  # N: (M, 4) rows [n, 0]
-        d_min = float(np.minimum.reduce(d))
+            self._have_prev = True
+        wrench = np.empty(6)
+        fn, d_min = kernels.contact_wrench(
+            np.ascontiguousarray(T_pt_p, dtype=np.float64),
+            self.points_p,
+            self._prev,
+            skin.kernel_kind,
+            skin.kernel_geom,
+            self._tissue,
+            mode,
+            inv_dt,
+            wrench,
+        )
         if not d_min < 0.0:
             return NO_CONTACT
-        touching = d < 0.0
-        # normal force per point (the tissue law at indentation -d, weighted), zero where not touching
-        fn = d * self._k2
-        fn -= self._k
-        fn *= d
-        if dt_s is not None and prev is not None and dt_s > 0.0:
-            V = X - prev  # (M, 4) rows [v·dt, 0]
-            V *= 1.0 / dt_s
-            vn = np.dot(V * N, _ONES4)
-            Vt = V - vn[:, None] * N
-            fn -= self._c * vn
-            np.maximum(fn, self._zero, out=fn)
-            fn *= touching
-            # force the probe exerts on the body at each point, in {pt}: pushes in, drags along its motion
-            slip = np.dot(Vt * Vt, _ONES4)
-            slip += self._vs2
-            np.sqrt(slip, out=slip)
-            drag = fn * self._mu
-            drag /= slip
-            drag += self._cv * touching
-            F = drag[:, None] * Vt
-            F -= fn[:, None] * N
-        else:
-            np.maximum(fn, self._zero, out=fn)
-            fn *= touching
-            F = (-fn)[:, None] * N
-        # rows [f, 0] · T[:, :3] = f · R: the forces in {p}
-        wrench = np.dot(self._W, np.dot(F, T_pt_p[:, :3]).ravel())
-        return ContactState(wrench, float(np.add.reduce(fn)), True, -d_min)
-
-
-_ONES4 = np.ones(4)
+        return ContactState(wrench, fn, True, -d_min)
 
 
 def truth_angles(R_b_p: np.ndarray, normal_b: np.ndarray) -> tuple[float, float]:

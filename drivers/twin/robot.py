@@ -18,6 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from bus.calibration import load_robot_limits
+from drivers.twin import kernels
 from drivers.twin.errors import IKError
 from drivers.twin.scenario import Robot
 
@@ -123,8 +124,9 @@ class Fr3Kinematics:
 class JointVelocityServo:
     """Joint state (q, dq) following delayed joint-velocity commands with lag and limits.
 
-    All times are integer nanoseconds on the simulated clock. The state is kept in plain Python
-    lists (7 joints: element loops are cheaper than array calls); ``q`` and ``dq`` return arrays.
+    All times are integer nanoseconds on the simulated clock. The state is one (2, 7) array (rows q,
+    dq) that :func:`drivers.twin.kernels.servo_advance` integrates in place; ``q`` and ``dq`` return
+    copies.
     """
 
     def __init__(self, cfg: Robot, kin: Fr3Kinematics, q0: np.ndarray) -> None:
@@ -133,8 +135,7 @@ class JointVelocityServo:
         self.upper = kin.upper.copy()
         self.vmax = kin.velocity_limit.copy()
         self.amax = np.asarray(cfg.accel_limit_rad_s2, dtype=float)
-        self._lo, self._hi = self.lower.tolist(), self.upper.tolist()
-        self._vmax, self._amax = self.vmax.tolist(), self.amax.tolist()
+        self._limits = np.ascontiguousarray(np.vstack([self.lower, self.upper, self.vmax, self.amax]))
         self._delay_ns = round(cfg.delay_s * 1e9)
         self._timeout_ns = round(cfg.command_timeout_s * 1e9)
         self._alpha_dt = -1.0
@@ -145,12 +146,12 @@ class JointVelocityServo:
     @property
     def q(self) -> np.ndarray:
         """(7,) joint positions, rad."""
-        return np.array(self._q)
+        return self._state[0].copy()
 
     @property
     def dq(self) -> np.ndarray:
         """(7,) joint velocities, rad/s."""
-        return np.array(self._dq)
+        return self._state[1].copy()
 
     def reset(self, q: np.ndarray) -> None:
         """Put the joints at ``q`` (7,) rad at rest; pending commands are dropped."""
@@ -163,18 +164,18 @@ class JointVelocityServo:
             raise ValueError(
                 f"joint {j + 1} at {q[j]:.4f} rad is outside its limits [{self.lower[j]:.4f}, {self.upper[j]:.4f}]"
             )
-        self._q = q.tolist()
-        self._dq = [0.0] * N_JOINTS
-        self._queue: deque[tuple[int, int, list[float]]] = deque()
-        self._target = [0.0] * N_JOINTS
+        self._state = np.zeros((2, N_JOINTS))
+        self._state[0] = q
+        self._queue: deque[tuple[int, int, np.ndarray]] = deque()
+        self._target = np.zeros(N_JOINTS)
         self._target_issued_ns = -(1 << 62)
 
     def command(self, dq_cmd: np.ndarray, now_ns: int) -> None:
         """Accept a joint velocity command (7,) rad/s issued at ``now_ns``; it acts after the delay."""
-        dq = np.asarray(dq_cmd, dtype=float)
-        if dq.shape != (N_JOINTS,) or not np.isfinite(dq).all():
+        dq = np.array(dq_cmd, dtype=np.float64)  # a private copy: the caller may reuse its array
+        if dq.shape != (N_JOINTS,) or not kernels.all_finite(dq):
             raise ValueError(f"dq_cmd must be 7 finite joint velocities in rad/s, got {dq_cmd!r}")
-        self._queue.append((now_ns + self._delay_ns, now_ns, dq.tolist()))
+        self._queue.append((now_ns + self._delay_ns, now_ns, dq))
 
     def advance(self, now_ns: int, dt_s: float) -> None:
         """Integrate one physics step of ``dt_s`` starting at ``now_ns``."""
@@ -185,30 +186,5 @@ class JointVelocityServo:
         if dt_s != self._alpha_dt:
             self._alpha_dt = dt_s
             self._alpha = 1.0 - math.exp(-dt_s / self.cfg.lag_s)
-        alpha = self._alpha
-        q, dq, target = self._q, self._dq, self._target
-        lo, hi, vmax, amax = self._lo, self._hi, self._vmax, self._amax
-        hit = False
-        for j in range(N_JOINTS):
-            d0 = dq[j]
-            step = alpha * ((0.0 if stale else target[j]) - d0)
-            a = amax[j] * dt_s
-            if step > a:
-                step = a
-            elif step < -a:
-                step = -a
-            d1 = d0 + step
-            v = vmax[j]
-            if d1 > v:
-                d1 = v
-            elif d1 < -v:
-                d1 = -v
-            qj = q[j] + 0.5 * (d0 + d1) * dt_s
-            if qj < lo[j]:
-                qj, d1, hit = lo[j], 0.0, True
-            elif qj > hi[j]:
-                qj, d1, hit = hi[j], 0.0, True
-            q[j] = qj
-            dq[j] = d1
-        if hit:
+        if kernels.servo_advance(self._state, self._target, stale, self._limits, self._alpha, dt_s):
             self.limit_hits += 1

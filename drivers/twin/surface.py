@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from drivers.twin import kernels
+
 
 @dataclass(frozen=True)
 class Quadric:
@@ -19,6 +21,12 @@ class Quadric:
     A: np.ndarray
     b: np.ndarray
     c: float
+
+    def __post_init__(self) -> None:
+        # float64 in C order: the compiled kernels' operands as they are
+        object.__setattr__(self, "A", np.ascontiguousarray(self.A, dtype=np.float64))
+        object.__setattr__(self, "b", np.ascontiguousarray(self.b, dtype=np.float64))
+        object.__setattr__(self, "c", float(self.c))
 
     @property
     def is_plane(self) -> bool:
@@ -67,23 +75,18 @@ class Quadric:
         """Nearest surface points of P (M, 3).
 
         Returns (X (M, 3) foot points, N (M, 3) unit outward normals at X, d (M,) signed distances,
-        positive outside). Exact for the plane and the cylinder, a few iterations for the ellipsoid.
+        positive outside). Exact for the plane and the cylinder, a few iterations (>= 1) for the
+        ellipsoid; the iteration is :func:`drivers.twin.kernels.quadric_foot`.
         """
-        P = np.asarray(P, dtype=float)
-        X = P
-        for k in range(iterations):
-            G = self.gradient(X)
-            fx = self.value(X)
-            gg = (G * G).sum(axis=1)
-            a = ((G @ self.A) * G).sum(axis=1)
-            disc = np.maximum(gg * gg - 4.0 * a * fx, 0.0)
-            s = -2.0 * fx / (gg + np.sqrt(disc))  # the root of f(X + s·G) = 0 nearest s = 0
-            X = X + s[:, None] * G
-            N = self.gradient(X)
-            N = N / np.sqrt((N * N).sum(axis=1))[:, None]
-            d = ((P - X) * N).sum(axis=1)
-            if k + 1 < iterations:
-                X = P - d[:, None] * N
+        if not (isinstance(iterations, int) and iterations >= 1):
+            raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+        P = np.ascontiguousarray(P, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 3:
+            raise ValueError(f"points must be (M, 3), got shape {P.shape}")
+        X = np.empty_like(P)
+        N = np.empty_like(P)
+        d = np.empty(len(P))
+        kernels.quadric_foot(self.A, self.b, self.c, P, iterations, X, N, d)
         return X, N, d
 
     def ray_entry(self, o: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -115,6 +118,8 @@ class SkinShape:
 
     kind: "plane" (z = 0), "cylinder" (axis along y through (0, *, -radius)) or "ellipsoid"
     (semi-axes centred at (0, 0, -az)); the top of each is the origin with normal +z.
+    ``kernel_kind`` and ``kernel_geom`` (4,) describe it to the compiled kernels
+    (:mod:`drivers.twin.kernels`).
     """
 
     def __init__(
@@ -123,57 +128,31 @@ class SkinShape:
         self.kind = kind
         if kind == "plane":
             self.quadric = Quadric.plane()
+            self.kernel_kind = kernels.PLANE
         elif kind == "cylinder":
             self.quadric = Quadric.cylinder(radius_m)
+            self.kernel_kind = kernels.CYLINDER
         elif kind == "ellipsoid":
             self.quadric = Quadric.ellipsoid(*semi_axes_m)
+            self.kernel_kind = kernels.ELLIPSOID
         else:
             raise ValueError(f"skin shape {kind!r} is not 'plane', 'cylinder' or 'ellipsoid'")
         self.radius_m = radius_m
-        ax, ay, az = (float(a) for a in np.diag(self.quadric.A))
-        # f = αx x² + αy y² + αz z² + z on homogeneous rows [x, y, z, 1]: [∇f, 0] = X·Hg,
-        # [2α ∘ ∇f, 0] = X·Hk, and 2f = Σ X ∘ (X·Hf) (each row)
-        self._Hg = np.array([[2 * ax, 0, 0, 0], [0, 2 * ay, 0, 0], [0, 0, 2 * az, 0], [0, 0, 1.0, 0]])
-        self._Hk = np.array(
-            [[4 * ax * ax, 0, 0, 0], [0, 4 * ay * ay, 0, 0], [0, 0, 4 * az * az, 0], [0, 0, 2 * az, 0]]
-        )
-        self._Hf = np.array([[2 * ax, 0, 0, 0], [0, 2 * ay, 0, 0], [0, 0, 2 * az, 1.0], [0, 0, 1.0, 0]])
-        self._a2 = np.array([2 * ax, 2 * ay, 2 * az, 0.0])  # G ∘ G -> 2 Gᵀ diag(α) G
+        # [αx, αy, αz, radius] of f = αx x² + αy y² + αz z² + z (the cylinder's distance uses the radius)
+        self.kernel_geom = np.array([*np.diag(self.quadric.A).tolist(), float(radius_m)])
 
     def distance(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distances (M,) (positive outside) and unit outward normals of the nearest skin points,
-        for points X (M, 4) in {pt} as homogeneous rows ``[x, y, z, 1]``; the normals come as (M, 4)
-        rows ``[nx, ny, nz, 0]``. Exact for plane and cylinder; for the ellipsoid one Newton step along
-        the gradient (error of second order in distance × curvature).
-
-        Ellipsoid: with G = ∇f(X), the step s solves f(X + s·G) = 0 (the root nearest 0), the normal is
-        ∇f(X + s·G) = G + s·(2α ∘ G) and the distance -s·|G|. G, 2α ∘ G and the factors of 2f are linear
-        in the homogeneous X: products with constant (4, 4) matrices (row sums are products with ones).
+        for points X in {pt}, (M, 3) or homogeneous rows ``[x, y, z, 1]`` (M, 4); the normals come as
+        (M, 4) rows ``[nx, ny, nz, 0]``. Exact for plane and cylinder; for the ellipsoid one Newton step
+        along the gradient G = ∇f(X): the step s solves f(X + s·G) = 0 (the root nearest 0), the normal
+        is ∇f(X + s·G) = G + s·(2α ∘ G) and the distance -s·|G| (error of second order in
+        distance × curvature).
         """
-        if self.kind == "plane":
-            return X[:, 2].copy(), np.broadcast_to(_EZ4, X.shape)
-        if self.kind == "cylinder":
-            r = self.radius_m
-            N = X * _XZ4
-            N[:, 2] += r
-            rho = np.hypot(N[:, 0], N[:, 2])
-            N /= rho[:, None]
-            return rho - r, N
-        G = np.dot(X, self._Hg)  # (M, 4) [∇f, 0]
-        f2 = np.dot(X * np.dot(X, self._Hf), _ONES4)  # 2 f
-        GG = G * G
-        gg = np.dot(GG, _ONES4)  # |G|²
-        den = gg * gg
-        den -= np.dot(GG, self._a2) * f2  # |G|⁴ - 4 (Gᵀ diag(α) G) f
-        np.maximum(den, 0.0, out=den)
-        np.sqrt(den, out=den)
-        den += gg
-        sn = f2 / den  # -s
-        N = G - sn[:, None] * np.dot(X, self._Hk)
-        N /= np.sqrt(np.dot(N * N, _ONES4))[:, None]
-        return sn * np.sqrt(gg), N
-
-
-_EZ4 = np.array([0.0, 0.0, 1.0, 0.0])
-_XZ4 = np.array([1.0, 0.0, 1.0, 0.0])
-_ONES4 = np.ones(4)
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] not in (3, 4):
+            raise ValueError(f"points must be (M, 3) or homogeneous (M, 4), got shape {X.shape}")
+        d = np.empty(len(X))
+        N = np.empty((len(X), 4))
+        kernels.skin_distance(self.kernel_kind, self.kernel_geom, X, d, N)
+        return d, N

@@ -19,9 +19,10 @@ import numpy as np
 from bus.calibration import Calibration, CalibrationError, load_calibration
 from bus.messages import BmodeFrame, RgbdFrame, RobotState, Truth
 from drivers.twin import geometry as g
+from drivers.twin import kernels
 from drivers.twin.body import Patient
 from drivers.twin.camera import D405, D405_MODES, Housing, SkinTexture
-from drivers.twin.contact import NO_CONTACT, ContactModel, ContactState, face_points, truth_angles
+from drivers.twin.contact import NO_CONTACT, ContactModel, ContactState, face_points
 from drivers.twin.errors import BmodeUnavailableError, ScenarioError
 from drivers.twin.robot import Fr3Kinematics, JointVelocityServo
 from drivers.twin.scenario import Scenario
@@ -108,6 +109,8 @@ class Twin:
         self._seq = {"robot": 0, "truth": 0, "bmode": 0, "left": 0, "right": 0}
         self._breathes = self.patient.breathes
         self._T_b_body0 = self.patient.T_b_body(0.0)
+        self._T_b_body_now, self._T_b_body_ns = self._T_b_body0, 0  # T_b_body() at _t_ns (cached)
+        self._physics_dt_ns = round(sc.robot.physics_dt_s * 1e9)
         self._T_pt_b = self.patient.T_pt_b(0.0)
         self._update_pose()
         self._contact = self._evaluate_contact(None)
@@ -166,21 +169,33 @@ class Twin:
 
     def snapshot(self) -> Snapshot:
         """The state the cameras and the scanner render from, frozen now."""
-        return Snapshot(self.t, self._T_b_p.copy(), self.T_b_body(), float(self._contact.wrench_p[2]))
+        return Snapshot(
+            self.t, self._T_b_p.copy(), self._body_pose().copy(), float(self._contact.wrench_p[2])
+        )
 
     def T_b_body(self) -> np.ndarray:
-        """(4, 4) the body frame in {b} now (moves with respiration)."""
-        return self.patient.T_b_body(self.t) if self._breathes else self._T_b_body0.copy()
+        """(4, 4) the body frame in {b} now (moves with respiration; a copy)."""
+        return self._body_pose().copy()
+
+    def _body_pose(self) -> np.ndarray:
+        """(4, 4) the body frame in {b} now, computed once per instant (not to be modified)."""
+        if self._breathes and self._T_b_body_ns != self._t_ns:
+            self._T_b_body_now = self.patient.T_b_body(self.t)
+            self._T_b_body_ns = self._t_ns
+        return self._T_b_body_now
 
     def T_body_p(self) -> np.ndarray:
         """(4, 4) the probe tip in the body frame now."""
-        return self.patient.T_body_pt @ self._T_pt_p
+        out = np.empty((4, 4))
+        kernels.compose(self.patient.T_body_pt, self._T_pt_p, out)
+        return out
 
     def _update_pose(self) -> None:
-        self._T_b_p = self.kinematics.T_b_p(self.servo.q)
+        self._T_b_p = T_b_p = self.kinematics.T_b_p(self.servo.q)
         if self._breathes:
-            self._T_pt_b = self.patient.T_pt_b(self.t)
-        self._T_pt_p = self._T_pt_b @ self._T_b_p
+            self._T_pt_b = self.patient.T_pt_b(self._t_ns * 1e-9)
+        self._T_pt_p = T_pt_p = np.empty((4, 4))
+        kernels.compose(self._T_pt_b, T_b_p, T_pt_p)
 
     def _evaluate_contact(self, dt_s: float | None) -> ContactState:
         if not self.patient.may_touch(self._T_pt_p[:3, 3], CONTACT_REACH_M):
@@ -199,18 +214,23 @@ class Twin:
         if dq_cmd is not None:
             self.servo.command(dq_cmd, self._t_ns)
         total_ns = round(dt * 1e9)
-        n = max(1, math.ceil(total_ns / round(self.scenario.robot.physics_dt_s * 1e9) - 1e-9))
-        start = self._t_ns
-        for i in range(n):
-            t0 = self._t_ns
-            t1 = start + (total_ns * (i + 1)) // n
+        n = max(1, math.ceil(total_ns / self._physics_dt_ns - 1e-9))
+        start = t0 = self._t_ns
+        advance, update_pose, evaluate, filter_wrench = (
+            self.servo.advance,
+            self._update_pose,
+            self._evaluate_contact,
+            self.wrench.update,
+        )
+        for i in range(1, n + 1):
+            t1 = start + (total_ns * i) // n
             h = (t1 - t0) * 1e-9
-            self.servo.advance(t0, h)
-            self._t_ns = t1
-            self._step += 1
-            self._update_pose()
-            self._contact = self._evaluate_contact(h)
-            self.wrench.update(self._contact.wrench_p, h)
+            advance(t0, h)
+            self._t_ns = t0 = t1
+            update_pose()
+            self._contact = contact = evaluate(h)
+            filter_wrench(contact.wrench_p, h)
+        self._step += n
 
     # ------------------------------------------------------------------------------------------
     # device read-outs
@@ -314,24 +334,30 @@ class Twin:
     def truth(self) -> Truth:
         """Ground truth now: the outward normal and the point of the undeformed skin nearest the tip,
         the probe's tilt (about probe x) and in-plane angle relative to that normal, the contact force."""
-        T_b_body = self.T_b_body()
-        tip = self.T_body_p()[:3, 3]
-        X, N, _ = self.patient.skin_body.foot(tip[None], iterations=4)
-        R = T_b_body[:3, :3]
-        normal_b = R @ N[0]
-        contact_b = R @ X[0] + T_b_body[:3, 3]
-        tilt, inplane = truth_angles(self._T_b_p[:3, :3], normal_b)
+        skin, out = self.patient.skin_body, np.empty(8)  # [normal_b, contact_b, tilt, in-plane]
+        kernels.skin_truth(
+            skin.A,
+            skin.b,
+            skin.c,
+            self.patient.T_body_pt,
+            self._T_pt_p,
+            self._body_pose(),
+            self._T_b_p[:3, :3],
+            4,
+            out,
+        )
         seq = self._seq["truth"]
         self._seq["truth"] = seq + 1
+        contact = self._contact
         return Truth(
             seq=seq,
             stamp_s=self.t + self.stamp_offset_s,
-            normal_b=normal_b,
-            contact_b=contact_b,
-            tilt_rad=tilt,
-            inplane_rad=inplane,
-            force_n=float(self._contact.wrench_p[2]),
-            in_contact=self._contact.in_contact,
+            normal_b=out[0:3],
+            contact_b=out[3:6],
+            tilt_rad=float(out[6]),
+            inplane_rad=float(out[7]),
+            force_n=float(contact.wrench_p[2]),
+            in_contact=contact.in_contact,
             scene=self.scenario.name,
         )
 

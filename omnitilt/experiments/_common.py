@@ -23,7 +23,7 @@ import numpy as np
 
 from backend.config import ConfigError, load_config
 from backend.core import BackendCore
-from backend.lockstep import Lockstep, LockstepConfig
+from backend.lockstep import RENDER_MODES, Lockstep, LockstepConfig
 from bus.messages import Event, json_safe
 
 
@@ -48,6 +48,12 @@ def parser(prog: str, description: str) -> argparse.ArgumentParser:
     )
     p.add_argument("--config", metavar="TOML", help="backend configuration file")
     p.add_argument("--latency-ms", type=float, default=15.0, help="camera-to-core latency in lockstep (ms)")
+    p.add_argument(
+        "--render",
+        choices=RENDER_MODES,
+        default="process",
+        help="render the cameras and the B-mode in a worker process (default) or inline",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines")
     return p
 
@@ -70,7 +76,8 @@ class Progress:
 
 @dataclass
 class Rig:
-    """A twin, a backend core and the lockstep shell that drives them."""
+    """A twin, a backend core and the lockstep shell that drives them. :meth:`close` (or ``with``) ends
+    the shell's render worker and removes the scratch presets; dropping the rig does the same."""
 
     twin: Any
     core: BackendCore
@@ -91,6 +98,17 @@ class Rig:
         except Exception as exc:
             raise ExperimentError(f"{phase}: {exc}") from None
 
+    def close(self) -> None:
+        self.lockstep.close()
+        if self.scratch is not None:
+            self.scratch.cleanup()
+
+    def __enter__(self) -> Rig:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 def build(
     scene: str,
@@ -100,8 +118,9 @@ def build(
     presets_dir: str | Path | None = None,
 ) -> Rig:
     """The twin of ``scene`` (with ``args.set`` overrides), a core configured by ``backend_sets`` then
-    ``args.backend_set``, and a lockstep shell reporting events to the progress printer. Without
-    ``presets_dir`` the run's presets go to a temporary directory removed with the rig."""
+    ``args.backend_set``, and a lockstep shell reporting events to the progress printer, rendering as
+    ``args.render`` says (a worker process by default). Without ``presets_dir`` the run's presets go
+    to a temporary directory removed with the rig."""
     from drivers.twin import Twin, load_scenario
 
     scenario = load_scenario(scene, list(args.set))
@@ -117,7 +136,10 @@ def build(
     core = BackendCore(cfg, presets_dir=presets_dir)
     progress = Progress(args.quiet)
     ls = Lockstep(
-        twin, core, LockstepConfig(perception_latency_s=args.latency_ms / 1000.0), on_event=progress.event
+        twin,
+        core,
+        LockstepConfig(perception_latency_s=args.latency_ms / 1000.0, render=args.render),
+        on_event=progress.event,
     )
     return Rig(twin, core, ls, progress, scratch)
 

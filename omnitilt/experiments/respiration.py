@@ -188,9 +188,18 @@ def report(res: dict[str, Any]) -> int:
             "target-angle tracking during respiration",
         )
     )
+    parts = res["lockstep_wall_s_per_part"]
+    worker = {k: v for k, v in parts.items() if k.startswith("worker_")}
     print(
-        f"simulated {res['sim_s']:.1f} s in {res['wall_s']:.1f} s of wall time; lockstep wall time per part (s): "
-        + ", ".join(f"{k} {v:.1f}" for k, v in res["lockstep_wall_s_per_part"].items())
+        f"simulated {res['sim_s']:.1f} s in {res['wall_s']:.1f} s of wall time "
+        f"({res['wall_s'] / res['sim_s']:.2f} wall-s per simulated s); lockstep wall time per part (s): "
+        + ", ".join(f"{k} {v:.1f}" for k, v in parts.items() if k not in worker)
+        + (
+            "; in the render worker, on the other core: "
+            + ", ".join(f"{k} {v:.1f}" for k, v in worker.items())
+            if worker
+            else ""
+        )
     )
     g = GOALS
     cycles = ns["peak_to_peak"] >= 0.5 * abs(res["respiration"]["tilt_deg"])

@@ -1,0 +1,411 @@
+"""Compiled inner loops of the twin's physics step and its truth read-out (numba, compiled once and
+cached on disk).
+
+Each physics step of the twin used to spend most of its time in the per-call overhead of dozens of
+small numpy operations on a few dozen numbers. These kernels do that arithmetic in one call each,
+with the same formulas and the same order of operations as the numpy code they replace (sums over
+sample points and BLAS's small products may round differently in the last bit).
+
+Every kernel has one explicit signature on float64 C-contiguous arrays, so one compilation serves all
+calls and a wrongly typed argument raises ``TypeError`` instead of compiling a second version. The
+first use on a fresh install compiles them (a few seconds, then cached next to this module).
+
+Skin shapes (codes ``PLANE``, ``CYLINDER``, ``ELLIPSOID``) are described by ``geom`` (4,):
+``[αx, αy, αz, radius]`` of ``f = αx·x² + αy·y² + αz·z² + z`` (the ellipsoid) or the radius (m) of the
+cylinder with axis along y through (0, *, -radius); the plane is z = 0. All in the patient frame {pt}.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+PLANE = 0
+CYLINDER = 1
+ELLIPSOID = 2
+
+# tissue (6,): the per-sample-point law, each value already weighted by 1/M where it is a force
+TISSUE_STIFFNESS = 0  # k / M, N/m
+TISSUE_STIFFENING = 1  # k2 / M, N/m²
+TISSUE_DAMPING = 2  # c / M, N·s/m
+TISSUE_VISCOUS_FRICTION = 3  # c_v / M, N·s/m
+TISSUE_FRICTION_COEFFICIENT = 4  # μ
+TISSUE_SLIP_SPEED_SQ = 5  # v_s², m²/s²
+
+# contact modes: what the contact kernel does with the previous face positions
+EVALUATE = 0  # neither use nor overwrite them
+REMEMBER = 1  # overwrite them, no velocity (the first call after a reset)
+DIFFERENTIATE = 2  # velocity from them (damping, friction), then overwrite them
+
+_F64_2D = numba.float64[:, ::1]
+_F64_1D = numba.float64[::1]
+
+
+@numba.njit(
+    numba.types.UniTuple(numba.float64, 4)(numba.int64, _F64_1D, numba.float64, numba.float64, numba.float64),
+    cache=True,
+)
+def _skin_distance_at(kind, geom, x, y, z):
+    """(d, nx, ny, nz): signed distance (m, positive outside) and unit outward normal of the nearest
+    skin point of (x, y, z) in {pt}; the ellipsoid with one Newton step along the gradient."""
+    if kind == PLANE:
+        return z, 0.0, 0.0, 1.0
+    if kind == CYLINDER:
+        r = geom[3]
+        zr = z + r
+        rho = math.hypot(x, zr)
+        return rho - r, x / rho, 0.0, zr / rho
+    ax, ay, az = geom[0], geom[1], geom[2]
+    gx, gy, gz = 2.0 * ax * x, 2.0 * ay * y, 2.0 * az * z + 1.0  # ∇f
+    f2 = x * gx + y * gy + z * gz + z  # 2 f
+    gg = gx * gx + gy * gy + gz * gz  # |∇f|²
+    den = gg * gg - (2.0 * ax * (gx * gx) + 2.0 * ay * (gy * gy) + 2.0 * az * (gz * gz)) * f2
+    if den < 0.0:
+        den = 0.0
+    den = math.sqrt(den) + gg
+    sn = f2 / den  # -s, the step f(X + s·∇f) = 0 nearest s = 0
+    # the normal ∇f(X + s·∇f) = ∇f + s·(2α ∘ ∇f)
+    nx = gx - sn * (4.0 * ax * ax * x)
+    ny = gy - sn * (4.0 * ay * ay * y)
+    nz = gz - sn * (4.0 * az * az * z + 2.0 * az)
+    norm = math.sqrt(nx * nx + ny * ny + nz * nz)
+    return sn * math.sqrt(gg), nx / norm, ny / norm, nz / norm
+
+
+@numba.njit(numba.void(numba.int64, _F64_1D, _F64_2D, _F64_1D, _F64_2D), cache=True)
+def skin_distance(kind, geom, X, d, N):
+    """Signed distances ``d`` (M,) and outward normals ``N`` (M, 4) rows ``[n, 0]`` (both written) of
+    points ``X`` (M, 3) or homogeneous (M, 4) rows in {pt}."""
+    for i in range(X.shape[0]):
+        di, nx, ny, nz = _skin_distance_at(kind, geom, X[i, 0], X[i, 1], X[i, 2])
+        d[i] = di
+        N[i, 0] = nx
+        N[i, 1] = ny
+        N[i, 2] = nz
+        N[i, 3] = 0.0
+
+
+@numba.njit(
+    numba.types.UniTuple(numba.float64, 2)(
+        _F64_2D, _F64_2D, _F64_2D, numba.int64, _F64_1D, _F64_1D, numba.int64, numba.float64, _F64_1D
+    ),
+    cache=True,
+)
+def contact_wrench(T_pt_p, points_p, prev_pt, kind, geom, tissue, mode, inv_dt, wrench_p):
+    """The probe face against the skin, in one pass over its M sample points.
+
+    T_pt_p: (4, 4) probe pose in {pt}; points_p: (M, 3) face points in {p}; prev_pt: (M, 3) their
+    positions in {pt} at the previous call (read when ``mode`` is DIFFERENTIATE, overwritten unless it
+    is EVALUATE); inv_dt: 1 / time since that call (1/s). Writes ``wrench_p`` (6,) [f; τ], the wrench
+    the probe exerts on the body in {p} about the tip (N, N·m); returns (Σ normal force N, smallest
+    signed distance m). When no point is below the skin (smallest distance >= 0) the wrench is zero.
+
+    Per point below the skin (d < 0): normal force ``fn = max((k2·d − k)·d − c·v_n, 0)`` pushing along
+    −n, plus (with velocity) friction ``(μ·fn / sqrt(|v_t|² + v_s²) + c_v)·v_t`` along the tangential
+    velocity v_t of the face over the skin.
+    """
+    k, k2, c = tissue[TISSUE_STIFFNESS], tissue[TISSUE_STIFFENING], tissue[TISSUE_DAMPING]
+    cv, mu, vs2 = (
+        tissue[TISSUE_VISCOUS_FRICTION],
+        tissue[TISSUE_FRICTION_COEFFICIENT],
+        tissue[TISSUE_SLIP_SPEED_SQ],
+    )
+    for j in range(6):
+        wrench_p[j] = 0.0
+    fn_sum = 0.0
+    d_min = math.inf
+    for i in range(points_p.shape[0]):
+        px, py, pz = points_p[i, 0], points_p[i, 1], points_p[i, 2]
+        x = T_pt_p[0, 0] * px + T_pt_p[0, 1] * py + T_pt_p[0, 2] * pz + T_pt_p[0, 3]
+        y = T_pt_p[1, 0] * px + T_pt_p[1, 1] * py + T_pt_p[1, 2] * pz + T_pt_p[1, 3]
+        z = T_pt_p[2, 0] * px + T_pt_p[2, 1] * py + T_pt_p[2, 2] * pz + T_pt_p[2, 3]
+        vx = vy = vz = 0.0
+        if mode == DIFFERENTIATE:
+            vx = (x - prev_pt[i, 0]) * inv_dt
+            vy = (y - prev_pt[i, 1]) * inv_dt
+            vz = (z - prev_pt[i, 2]) * inv_dt
+        if mode != EVALUATE:
+            prev_pt[i, 0] = x
+            prev_pt[i, 1] = y
+            prev_pt[i, 2] = z
+        d, nx, ny, nz = _skin_distance_at(kind, geom, x, y, z)
+        if d < d_min:
+            d_min = d
+        if not d < 0.0:
+            continue
+        fn = (d * k2 - k) * d
+        if mode == DIFFERENTIATE:
+            vn = vx * nx + vy * ny + vz * nz
+            tx, ty, tz = vx - vn * nx, vy - vn * ny, vz - vn * nz
+            fn -= c * vn
+            if fn < 0.0:
+                fn = 0.0
+            drag = fn * mu / math.sqrt(tx * tx + ty * ty + tz * tz + vs2) + cv
+            fx, fy, fz = drag * tx - fn * nx, drag * ty - fn * ny, drag * tz - fn * nz
+        else:
+            if fn < 0.0:
+                fn = 0.0
+            fx, fy, fz = -fn * nx, -fn * ny, -fn * nz
+        fn_sum += fn
+        # the force in {p} (Rᵀ f) and its moment about the tip
+        gx = T_pt_p[0, 0] * fx + T_pt_p[1, 0] * fy + T_pt_p[2, 0] * fz
+        gy = T_pt_p[0, 1] * fx + T_pt_p[1, 1] * fy + T_pt_p[2, 1] * fz
+        gz = T_pt_p[0, 2] * fx + T_pt_p[1, 2] * fy + T_pt_p[2, 2] * fz
+        wrench_p[0] += gx
+        wrench_p[1] += gy
+        wrench_p[2] += gz
+        wrench_p[3] += py * gz - pz * gy
+        wrench_p[4] += pz * gx - px * gz
+        wrench_p[5] += px * gy - py * gx
+    if not d_min < 0.0:
+        for j in range(6):
+            wrench_p[j] = 0.0
+    return fn_sum, d_min
+
+
+@numba.njit(numba.void(_F64_2D, numba.float64, numba.float64, numba.float64, _F64_2D, _F64_2D), cache=True)
+def breathing_sandwich(A, c, s, lift, B, out):
+    """``out = A · M⁻¹ · B`` (all (4, 4)) with ``M⁻¹ = [[1, 0, 0, 0], [0, c, s, −s·lift], [0, −s, c,
+    −c·lift], [0, 0, 0, 1]]``, the inverse of the respiration motion (a lift ``lift`` m along z after a
+    rotation about x with cosine c and sine s)."""
+    m = np.empty((4, 4))  # A · M⁻¹
+    ty, tz = -s * lift, -c * lift
+    for i in range(4):
+        a0, a1, a2, a3 = A[i, 0], A[i, 1], A[i, 2], A[i, 3]
+        m[i, 0] = a0
+        m[i, 1] = a1 * c - a2 * s
+        m[i, 2] = a1 * s + a2 * c
+        m[i, 3] = a1 * ty + a2 * tz + a3
+    for i in range(4):
+        for j in range(4):
+            out[i, j] = m[i, 0] * B[0, j] + m[i, 1] * B[1, j] + m[i, 2] * B[2, j] + m[i, 3] * B[3, j]
+
+
+@numba.njit(numba.boolean(_F64_2D, _F64_1D, numba.boolean, _F64_2D, numba.float64, numba.float64), cache=True)
+def servo_advance(state, target, stale, limits, alpha, dt):
+    """One physics step of ``dt`` s of the joint-velocity servo, in place; returns whether a joint
+    was stopped at a position limit.
+
+    state: (2, J) rows q (rad), dq (rad/s); target: (J,) commanded velocity (rad/s; zero when
+    ``stale``); limits: (4, J) rows lower, upper (rad), velocity limit (rad/s), acceleration limit
+    (rad/s²); alpha: the first-order lag's factor for dt. The velocity moves by ``alpha·(target − dq)``
+    clipped to ±accel·dt, then to ±velocity limit; q integrates the mean velocity (trapezoid) and stops
+    (with dq = 0) at a position limit.
+    """
+    hit = False
+    for j in range(state.shape[1]):
+        d0 = state[1, j]
+        step = alpha * ((0.0 if stale else target[j]) - d0)
+        a = limits[3, j] * dt
+        if step > a:
+            step = a
+        elif step < -a:
+            step = -a
+        d1 = d0 + step
+        v = limits[2, j]
+        if d1 > v:
+            d1 = v
+        elif d1 < -v:
+            d1 = -v
+        qj = state[0, j] + 0.5 * (d0 + d1) * dt
+        if qj < limits[0, j]:
+            qj, d1, hit = limits[0, j], 0.0, True
+        elif qj > limits[1, j]:
+            qj, d1, hit = limits[1, j], 0.0, True
+        state[0, j] = qj
+        state[1, j] = d1
+    return hit
+
+
+@numba.njit(numba.boolean(_F64_1D), cache=True)
+def all_finite(x):
+    """Whether every element of ``x`` (N,) is finite."""
+    for v in x:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@numba.njit(numba.void(_F64_1D, _F64_1D, numba.float64), cache=True)
+def low_pass(y, u, beta):
+    """First-order low-pass step in place: ``y += beta·(u − y)`` (both (N,))."""
+    for i in range(y.shape[0]):
+        y[i] += beta * (u[i] - y[i])
+
+
+@numba.njit(
+    numba.void(_F64_1D, _F64_1D, numba.float64[:, :], numba.float64, _F64_1D, _F64_1D, _F64_1D), cache=True
+)
+def wrench_reading(filtered, bias, R_b_p, mg, com_p, noise, out):
+    """``out`` (6,) = filtered + bias + payload + noise (each (6,) [f; τ] in {p}, N and N·m), where the
+    payload wrench is the weight ``mg`` (N) of an unmodelled mass at ``com_p`` (3,) m in {p}, with the
+    probe at orientation ``R_b_p`` (3, 3): force ``R_b_pᵀ · (0, 0, mg)``, torque ``com_p × force``."""
+    fx, fy, fz = mg * R_b_p[2, 0], mg * R_b_p[2, 1], mg * R_b_p[2, 2]
+    cx, cy, cz = com_p[0], com_p[1], com_p[2]
+    out[0] = filtered[0] + bias[0] + fx + noise[0]
+    out[1] = filtered[1] + bias[1] + fy + noise[1]
+    out[2] = filtered[2] + bias[2] + fz + noise[2]
+    out[3] = filtered[3] + bias[3] + (cy * fz - cz * fy) + noise[3]
+    out[4] = filtered[4] + bias[4] + (cz * fx - cx * fz) + noise[4]
+    out[5] = filtered[5] + bias[5] + (cx * fy - cy * fx) + noise[5]
+
+
+@numba.njit(numba.void(_F64_2D, _F64_2D, _F64_2D), cache=True)
+def compose(A, B, out):
+    """``out = A · B`` of two (4, 4) transforms (``out`` must not be either operand)."""
+    for i in range(4):
+        a0, a1, a2, a3 = A[i, 0], A[i, 1], A[i, 2], A[i, 3]
+        for j in range(4):
+            out[i, j] = a0 * B[0, j] + a1 * B[1, j] + a2 * B[2, j] + a3 * B[3, j]
+
+
+@numba.njit(numba.void(_F64_2D, numba.float64, numba.float64, numba.float64, _F64_2D), cache=True)
+def breathing_motion(A, c, s, lift, out):
+    """``out = A · M`` (both (4, 4)) with ``M = [[1, 0, 0, 0], [0, c, −s, 0], [0, s, c, lift],
+    [0, 0, 0, 1]]``, the respiration motion (a rotation about x with cosine c and sine s, then a lift
+    ``lift`` m along z)."""
+    for i in range(4):
+        a0, a1, a2, a3 = A[i, 0], A[i, 1], A[i, 2], A[i, 3]
+        out[i, 0] = a0
+        out[i, 1] = a1 * c + a2 * s
+        out[i, 2] = a2 * c - a1 * s
+        out[i, 3] = a2 * lift + a3
+
+
+@numba.njit(
+    numba.types.UniTuple(numba.float64, 7)(
+        _F64_2D, _F64_1D, numba.float64, numba.float64, numba.float64, numba.float64, numba.int64
+    ),
+    cache=True,
+)
+def _quadric_foot_at(A, b, c, p0, p1, p2, iterations):
+    """(x, y, z, nx, ny, nz, d): the foot point, unit outward normal and signed distance of the point
+    (p0, p1, p2) on the quadric ``xᵀAx + b·x + c = 0`` (see :func:`quadric_foot`)."""
+    x0, x1, x2 = p0, p1, p2
+    n0 = n1 = n2 = dist = 0.0
+    for k in range(iterations):
+        y0, y1, y2 = 2.0 * x0, 2.0 * x1, 2.0 * x2
+        g0 = y0 * A[0, 0] + y1 * A[1, 0] + y2 * A[2, 0] + b[0]
+        g1 = y0 * A[0, 1] + y1 * A[1, 1] + y2 * A[2, 1] + b[1]
+        g2 = y0 * A[0, 2] + y1 * A[1, 2] + y2 * A[2, 2] + b[2]
+        h0 = x0 * A[0, 0] + x1 * A[1, 0] + x2 * A[2, 0]
+        h1 = x0 * A[0, 1] + x1 * A[1, 1] + x2 * A[2, 1]
+        h2 = x0 * A[0, 2] + x1 * A[1, 2] + x2 * A[2, 2]
+        f = (h0 * x0 + h1 * x1 + h2 * x2) + (x0 * b[0] + x1 * b[1] + x2 * b[2]) + c
+        gg = g0 * g0 + g1 * g1 + g2 * g2
+        q0 = g0 * A[0, 0] + g1 * A[1, 0] + g2 * A[2, 0]
+        q1 = g0 * A[0, 1] + g1 * A[1, 1] + g2 * A[2, 1]
+        q2 = g0 * A[0, 2] + g1 * A[1, 2] + g2 * A[2, 2]
+        a = q0 * g0 + q1 * g1 + q2 * g2
+        disc = gg * gg - 4.0 * a * f
+        if disc < 0.0:
+            disc = 0.0
+        s = -2.0 * f / (gg + math.sqrt(disc))
+        x0, x1, x2 = x0 + s * g0, x1 + s * g1, x2 + s * g2
+        y0, y1, y2 = 2.0 * x0, 2.0 * x1, 2.0 * x2
+        n0 = y0 * A[0, 0] + y1 * A[1, 0] + y2 * A[2, 0] + b[0]
+        n1 = y0 * A[0, 1] + y1 * A[1, 1] + y2 * A[2, 1] + b[1]
+        n2 = y0 * A[0, 2] + y1 * A[1, 2] + y2 * A[2, 2] + b[2]
+        norm = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        n0, n1, n2 = n0 / norm, n1 / norm, n2 / norm
+        dist = (p0 - x0) * n0 + (p1 - x1) * n1 + (p2 - x2) * n2
+        if k + 1 < iterations:
+            x0, x1, x2 = p0 - dist * n0, p1 - dist * n1, p2 - dist * n2
+    return x0, x1, x2, n0, n1, n2, dist
+
+
+@numba.njit(
+    numba.void(_F64_2D, _F64_1D, numba.float64, _F64_2D, numba.int64, _F64_2D, _F64_2D, _F64_1D), cache=True
+)
+def quadric_foot(A, b, c, P, iterations, X, N, d):
+    """Nearest points of points ``P`` (M, 3) on the quadric ``f(x) = xᵀAx + b·x + c = 0`` (A (3, 3)
+    symmetric, b (3,)); writes the foot points ``X`` (M, 3), the unit outward normals ``N`` (M, 3) at
+    them and the signed distances ``d`` (M,) (positive where f > 0). ``iterations`` >= 1.
+
+    Each iteration steps along the gradient G = ∇f(X) = 2X·A + b to the root of f(X + s·G) = 0
+    nearest s = 0, ``s = −2f / (|G|² + sqrt(|G|⁴ − 4·(GᵀAG)·f))``, takes the normal there and the
+    distance along it, and (but for the last) restarts from P minus that distance along the normal.
+    """
+    for i in range(P.shape[0]):
+        X[i, 0], X[i, 1], X[i, 2], N[i, 0], N[i, 1], N[i, 2], d[i] = _quadric_foot_at(
+            A, b, c, P[i, 0], P[i, 1], P[i, 2], iterations
+        )
+
+
+@numba.njit(
+    numba.types.UniTuple(numba.float64, 2)(numba.float64[:, :], numba.float64, numba.float64, numba.float64),
+    cache=True,
+)
+def _probe_angles_at(R_b_p, n0, n1, n2):
+    """(tilt, in-plane) rad of the probe at orientation ``R_b_p`` (3, 3) relative to the outward normal
+    (n0, n1, n2): in the normal frame (u, y0, m) with m = −n/|n|, u = probe x projected off m and
+    normalised, y0 = m × u, and a = probe z: tilt = atan2(−a·y0, a·m), in-plane = atan2(a·u,
+    hypot(a·y0, a·m))."""
+    m0, m1, m2 = -n0, -n1, -n2
+    nm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    m0, m1, m2 = m0 / nm, m1 / nm, m2 / nm
+    x0, x1, x2 = R_b_p[0, 0], R_b_p[1, 0], R_b_p[2, 0]
+    xm = x0 * m0 + x1 * m1 + x2 * m2
+    u0, u1, u2 = x0 - xm * m0, x1 - xm * m1, x2 - xm * m2
+    nu = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    u0, u1, u2 = u0 / nu, u1 / nu, u2 / nu
+    v0, v1, v2 = m1 * u2 - m2 * u1, m2 * u0 - m0 * u2, m0 * u1 - m1 * u0  # y0 = m × u
+    a0, a1, a2 = R_b_p[0, 2], R_b_p[1, 2], R_b_p[2, 2]
+    ay = a0 * v0 + a1 * v1 + a2 * v2
+    az = a0 * m0 + a1 * m1 + a2 * m2
+    ax = a0 * u0 + a1 * u1 + a2 * u2
+    return math.atan2(-ay, az), math.atan2(ax, math.hypot(ay, az))
+
+
+@numba.njit(
+    numba.void(
+        _F64_2D, _F64_1D, numba.float64, _F64_2D, _F64_2D, _F64_2D, numba.float64[:, :], numba.int64, _F64_1D
+    ),
+    cache=True,
+)
+def skin_truth(A, b, c, T_body_pt, T_pt_p, T_b_body, R_b_p, iterations, out):
+    """The twin's ground-truth geometry in one pass: ``out`` (8,) = [normal_b (3), contact_b (3), tilt,
+    in-plane] (unit, m, rad, rad).
+
+    The tip ``T_body_pt · T_pt_p`` (both (4, 4); its column 3, as :func:`compose` gives it) in the body
+    frame, its foot point on the skin quadric (A, b, c) of that frame (:func:`quadric_foot`,
+    ``iterations``), the normal and the point taken to {b} by ``T_b_body`` (4, 4), and the probe angles
+    of ``R_b_p`` (3, 3) relative to that normal (:func:`_probe_angles_at`).
+    """
+    tip = np.empty(3)
+    for i in range(3):
+        a0, a1, a2, a3 = T_body_pt[i, 0], T_body_pt[i, 1], T_body_pt[i, 2], T_body_pt[i, 3]
+        tip[i] = a0 * T_pt_p[0, 3] + a1 * T_pt_p[1, 3] + a2 * T_pt_p[2, 3] + a3 * T_pt_p[3, 3]
+    x0, x1, x2, n0, n1, n2, _ = _quadric_foot_at(A, b, c, tip[0], tip[1], tip[2], iterations)
+    for i in range(3):
+        r0, r1, r2 = T_b_body[i, 0], T_b_body[i, 1], T_b_body[i, 2]
+        out[i] = r0 * n0 + r1 * n1 + r2 * n2
+        out[3 + i] = r0 * x0 + r1 * x1 + r2 * x2 + T_b_body[i, 3]
+    out[6], out[7] = _probe_angles_at(R_b_p, out[0], out[1], out[2])
+
+
+@numba.njit(
+    numba.boolean(
+        numba.float64[:],
+        numba.float64,
+        numba.float64,
+        numba.float64,
+        numba.float64,
+        numba.float64,
+        numba.float64,
+    ),
+    cache=True,
+)
+def may_touch(tip_pt, ax, ay, az, half_x, half_y, reach):
+    """Whether a probe tip at ``tip_pt`` (3,) in {pt} is over the footprint ``|x| <= half_x``, ``|y| <=
+    half_y`` (m, widened by ``reach``) and within ``reach`` m of the skin ``f = αx·x² + αy·y² + αz·z² +
+    z`` by the first-order distance ``f / |∇f|``."""
+    x, y, z = tip_pt[0], tip_pt[1], tip_pt[2]
+    if abs(x) > half_x + reach or abs(y) > half_y + reach:
+        return False
+    f = ax * x * x + ay * y * y + az * z * z + z
+    gx, gy, gz = 2 * ax * x, 2 * ay * y, 2 * az * z + 1.0
+    grad = math.sqrt(gx * gx + gy * gy + gz * gz)
+    return f / grad <= reach

@@ -1,0 +1,317 @@
+"""The twin's compiled kernels against plain numpy statements of the same physics: skin distance and
+normal, the contact law (indentation, damping, friction, wrench about the tip), the servo step, the
+respiration pose, the wrench low-pass and reading, the foot point on a quadric, the truth geometry
+(foot point, normal, probe angles), the contact gate, the 4×4 products; and their single float64
+signatures."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from drivers.twin import kernels
+from drivers.twin.contact import truth_angles
+from drivers.twin.geometry import axis_angle, transform
+from drivers.twin.surface import Quadric, SkinShape
+
+SHAPES = {
+    "plane": SkinShape("plane"),
+    "cylinder": SkinShape("cylinder", radius_m=0.035),
+    "ellipsoid": SkinShape("ellipsoid", semi_axes_m=(0.16, 0.28, 0.11)),
+}
+
+
+def _reference_distance(shape: SkinShape, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (M,) and unit normal (M, 3) of points P (M, 3), written out in numpy."""
+    x, _, z = P.T
+    if shape.kind == "plane":
+        return z.copy(), np.tile([0.0, 0.0, 1.0], (len(P), 1))
+    if shape.kind == "cylinder":
+        r = shape.radius_m
+        rho = np.hypot(x, z + r)
+        return rho - r, np.column_stack([x / rho, np.zeros_like(x), (z + r) / rho])
+    alpha = np.diag(shape.quadric.A)
+    G = 2.0 * alpha * P + [0.0, 0.0, 1.0]
+    f = (alpha * P * P).sum(axis=1) + z
+    gg = (G * G).sum(axis=1)
+    s = -2.0 * f / (gg + np.sqrt(np.maximum(gg * gg - 4.0 * (alpha * G * G).sum(axis=1) * f, 0.0)))
+    N = G + s[:, None] * 2.0 * alpha * G
+    return -s * np.sqrt(gg), N / np.linalg.norm(N, axis=1)[:, None]
+
+
+def _points_near_skin(rng: np.random.Generator, m: int) -> np.ndarray:
+    return np.column_stack(
+        [rng.uniform(-0.03, 0.03, m), rng.uniform(-0.05, 0.05, m), rng.uniform(-0.015, 0.01, m)]
+    )
+
+
+@pytest.mark.parametrize("kind", list(SHAPES))
+def test_skin_distance_matches_the_numpy_formulas(kind: str) -> None:
+    shape = SHAPES[kind]
+    P = _points_near_skin(np.random.default_rng(1), 200)
+    d, N = shape.distance(P)
+    d_ref, N_ref = _reference_distance(shape, P)
+    assert d == pytest.approx(d_ref, rel=1e-12, abs=1e-17)
+    assert N[:, :3] == pytest.approx(N_ref, rel=1e-12, abs=1e-15)
+    assert np.all(N[:, 3] == 0.0)
+    d_h, N_h = shape.distance(np.column_stack([P, np.ones(len(P))]))  # homogeneous rows: same answer
+    assert np.array_equal(d_h, d) and np.array_equal(N_h, N)
+
+
+def test_ellipsoid_distance_is_second_order_close_to_the_true_foot_point() -> None:
+    shape = SHAPES["ellipsoid"]
+    P = _points_near_skin(np.random.default_rng(2), 100)
+    d, _ = shape.distance(P)
+    _, _, d_true = shape.quadric.foot(P, iterations=8)
+    curvature = 1.0 / 0.11
+    assert np.abs(d - d_true).max() <= 2.0 * curvature * (d_true**2).max()
+    assert np.abs(d - d_true).max() > 0.0  # one Newton step is not the exact foot point
+
+
+def _reference_contact(
+    shape: SkinShape, tissue: np.ndarray, T: np.ndarray, P: np.ndarray, prev: np.ndarray | None, dt: float
+) -> tuple[np.ndarray, float, float]:
+    """(wrench (6,), Σ normal force, smallest distance) of face points P (M, 3) in {p}, in numpy."""
+    k, k2, c, cv, mu, vs2 = tissue
+    X = P @ T[:3, :3].T + T[:3, 3]
+    d, N = _reference_distance(shape, X)
+    touching = d < 0.0
+    fn = np.where(touching, k * (-d) + k2 * d * d, 0.0)
+    F = np.zeros_like(X)
+    if prev is not None:
+        V = (X - prev) / dt
+        vn = (V * N).sum(axis=1)
+        Vt = V - vn[:, None] * N
+        fn = np.where(touching, np.maximum(fn - c * vn, 0.0), 0.0)
+        drag = mu * fn / np.sqrt((Vt * Vt).sum(axis=1) + vs2) + cv
+        F += np.where(touching, drag, 0.0)[:, None] * Vt
+    else:
+        fn = np.maximum(fn, 0.0)
+    F -= fn[:, None] * N
+    F_p = F @ T[:3, :3]
+    wrench = np.concatenate([F_p.sum(axis=0), np.cross(P, F_p).sum(axis=0)])
+    if not d.min() < 0.0:
+        wrench = np.zeros(6)
+    return wrench, float(fn.sum()), float(d.min())
+
+
+def _face() -> np.ndarray:
+    xs, ys = np.meshgrid(np.linspace(-0.024, 0.024, 7), np.linspace(-0.009, 0.009, 3), indexing="ij")
+    X, Y = xs.ravel(), ys.ravel()
+    return np.ascontiguousarray(np.column_stack([X, Y, -(0.05 - np.sqrt(0.05**2 - X**2))]))
+
+
+@pytest.mark.parametrize("kind", list(SHAPES))
+def test_contact_kernel_matches_the_numpy_tissue_law(kind: str) -> None:
+    shape = SHAPES[kind]
+    rng = np.random.default_rng(3)
+    tissue = np.array([600.0 / 21, 8000.0 / 21, 30.0 / 21, 10.0 / 21, 0.25, 0.002**2])
+    P = _face()
+    prev = np.zeros_like(P)
+    R_down = np.diag([1.0, -1.0, -1.0])  # probe z into the skin
+    dt = 0.001
+    T_prev = None
+    checked = 0
+    for _ in range(40):
+        R = R_down @ axis_angle(rng.standard_normal(3), rng.uniform(0.0, 0.3))
+        T = transform(R, [rng.uniform(-0.01, 0.01), rng.uniform(-0.02, 0.02), rng.uniform(-0.012, 0.003)])
+        mode = kernels.REMEMBER if T_prev is None else kernels.DIFFERENTIATE
+        prev_before = prev.copy()
+        wrench = np.empty(6)
+        fn, d_min = kernels.contact_wrench(
+            T, P, prev, shape.kernel_kind, shape.kernel_geom, tissue, mode, 1.0 / dt, wrench
+        )
+        ref_prev = None if T_prev is None else prev_before
+        w_ref, fn_ref, d_ref = _reference_contact(shape, tissue, T, P, ref_prev, dt)
+        scale = max(1.0, np.abs(w_ref).max())
+        assert np.abs(wrench - w_ref).max() <= 1e-12 * scale
+        assert fn == pytest.approx(fn_ref, rel=1e-12, abs=1e-15) and d_min == pytest.approx(d_ref, rel=1e-12)
+        assert np.allclose(prev, P @ T[:3, :3].T + T[:3, 3], rtol=0.0, atol=1e-15)  # remembered
+        checked += d_min < 0.0
+        # EVALUATE neither reads nor overwrites the remembered positions
+        kept = prev.copy()
+        kernels.contact_wrench(
+            np.eye(4), P, prev, shape.kernel_kind, shape.kernel_geom, tissue, kernels.EVALUATE, 0.0, wrench
+        )
+        assert np.array_equal(prev, kept)
+        T_prev = T
+    assert checked >= 10  # most poses touch the skin
+
+
+def _reference_servo(q, dq, target, stale, limits, alpha, dt):
+    lo, hi, vmax, amax = limits
+    hit = False
+    for j in range(len(q)):
+        d0 = dq[j]
+        step = min(max(alpha * ((0.0 if stale else target[j]) - d0), -amax[j] * dt), amax[j] * dt)
+        d1 = min(max(d0 + step, -vmax[j]), vmax[j])
+        qj = q[j] + 0.5 * (d0 + d1) * dt
+        if qj < lo[j] or qj > hi[j]:
+            qj, d1, hit = (lo[j] if qj < lo[j] else hi[j]), 0.0, True
+        q[j], dq[j] = qj, d1
+    return hit
+
+
+def test_servo_kernel_is_bit_identical_to_the_scalar_loop() -> None:
+    rng = np.random.default_rng(4)
+    limits = np.ascontiguousarray(
+        np.vstack([np.full(7, -0.1), np.full(7, 0.1), np.full(7, 2.0), np.full(7, 10.0)])
+    )
+    state = np.zeros((2, 7))
+    q_ref, dq_ref = [0.0] * 7, [0.0] * 7
+    hits = 0
+    alpha = 1.0 - math.exp(-0.001 / 0.015)
+    for k in range(3000):
+        target = rng.uniform(-1.0, 3.0, 7)  # drifts to the upper limits
+        stale = k % 50 > 40
+        hit = kernels.servo_advance(state, target, stale, limits, alpha, 0.001)
+        assert hit == _reference_servo(q_ref, dq_ref, target.tolist(), stale, limits.tolist(), alpha, 0.001)
+        hits += hit
+        assert state[0].tolist() == q_ref and state[1].tolist() == dq_ref
+    assert hits > 0  # the position limits were reached
+
+
+def test_breathing_sandwich_is_the_matrix_product() -> None:
+    rng = np.random.default_rng(5)
+    A = transform(axis_angle(rng.standard_normal(3), 0.7), rng.standard_normal(3))
+    B = transform(axis_angle(rng.standard_normal(3), 1.9), rng.standard_normal(3))
+    a, lift = 0.05, 0.012
+    c, s = math.cos(a), math.sin(a)
+    M_inv = np.array([[1.0, 0, 0, 0], [0, c, s, -s * lift], [0, -s, c, -c * lift], [0, 0, 0, 1.0]])
+    out = np.empty((4, 4))
+    kernels.breathing_sandwich(A, c, s, lift, B, out)
+    assert out == pytest.approx(A @ M_inv @ B, rel=0.0, abs=1e-15)
+
+
+def test_low_pass_and_reading_are_bit_identical_to_numpy() -> None:
+    rng = np.random.default_rng(6)
+    y, u = rng.standard_normal(6), rng.standard_normal(6)
+    y_ref = y.copy()
+    y_ref += 0.3 * (u - y_ref)
+    kernels.low_pass(y, u, 0.3)
+    assert np.array_equal(y, y_ref)
+    f, b, n, com = (
+        rng.standard_normal(6),
+        rng.standard_normal(6),
+        rng.standard_normal(6),
+        rng.standard_normal(3),
+    )
+    R = axis_angle(rng.standard_normal(3), 1.1)
+    mg = 0.4
+    force = mg * R[2]
+    payload = np.concatenate([force, np.cross(com, force)])
+    out = np.empty(6)
+    kernels.wrench_reading(f, b, R, mg, com, n, out)
+    assert out == pytest.approx(f + b + payload + n, rel=1e-15, abs=1e-15)
+
+
+def test_kernels_have_one_float64_signature_and_refuse_other_types() -> None:
+    for kernel in (
+        kernels.skin_distance,
+        kernels.contact_wrench,
+        kernels.servo_advance,
+        kernels.breathing_sandwich,
+        kernels.low_pass,
+        kernels.wrench_reading,
+        kernels.all_finite,
+        kernels.compose,
+        kernels.breathing_motion,
+        kernels.quadric_foot,
+        kernels.skin_truth,
+        kernels.may_touch,
+    ):
+        assert len(kernel.signatures) == 1, kernel
+    with pytest.raises(TypeError):
+        kernels.low_pass(np.zeros(6, dtype=np.float32), np.zeros(6, dtype=np.float32), 0.5)
+    with pytest.raises(TypeError):
+        kernels.all_finite(np.zeros(12)[::2])  # not contiguous
+    assert kernels.all_finite(np.arange(7.0)) and not kernels.all_finite(np.array([0.0, np.inf]))
+    assert not kernels.all_finite(np.array([np.nan]))
+
+
+def _reference_foot(q: Quadric, P: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The foot point iteration of :meth:`Quadric.foot` written out in numpy."""
+    A, b, c = q.A, q.b, q.c
+    X = P
+    for k in range(iterations):
+        G = 2.0 * X @ A + b
+        fx = ((X @ A) * X).sum(axis=1) + X @ b + c
+        gg = (G * G).sum(axis=1)
+        a = ((G @ A) * G).sum(axis=1)
+        s = -2.0 * fx / (gg + np.sqrt(np.maximum(gg * gg - 4.0 * a * fx, 0.0)))
+        X = X + s[:, None] * G
+        N = 2.0 * X @ A + b
+        N = N / np.sqrt((N * N).sum(axis=1))[:, None]
+        d = ((P - X) * N).sum(axis=1)
+        if k + 1 < iterations:
+            X = P - d[:, None] * N
+    return X, N, d
+
+
+@pytest.mark.parametrize("kind", list(SHAPES))
+def test_quadric_foot_matches_the_numpy_iteration_in_a_moved_frame(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    T = transform(axis_angle(rng.standard_normal(3), 0.4), rng.uniform(-0.05, 0.05, 3))
+    q = SHAPES[kind].quadric.in_frame(T)  # a full A, b and c, as the skin in the body frame
+    P = (_points_near_skin(rng, 300) - T[:3, 3]) @ T[:3, :3]  # near the skin, in the new frame
+    for iterations in (1, 4, 6):
+        X, N, d = q.foot(P, iterations=iterations)
+        X_ref, N_ref, d_ref = _reference_foot(q, P, iterations)
+        assert np.abs(X - X_ref).max() <= 1e-15 and np.abs(N - N_ref).max() <= 1e-14
+        assert np.abs(d - d_ref).max() <= 1e-15
+    assert np.abs(q.value(X)).max() <= 1e-9  # on the surface
+    assert np.allclose(P - d[:, None] * N, X, rtol=0.0, atol=1e-9)  # along the normal
+    with pytest.raises(ValueError, match="iterations"):
+        q.foot(P, iterations=0)
+
+
+def test_skin_truth_is_the_foot_point_and_truth_angles_in_the_base_frame() -> None:
+    rng = np.random.default_rng(8)
+    q = SHAPES["ellipsoid"].quadric
+    R_down = np.diag([1.0, -1.0, -1.0])  # probe z into the skin
+    for _ in range(100):
+        T_body_pt = transform(axis_angle(rng.standard_normal(3), 0.3), rng.uniform(-0.05, 0.05, 3))
+        skin = q.in_frame(np.linalg.inv(T_body_pt))  # the skin in {body}
+        tip_pt = _points_near_skin(rng, 1)[0]
+        T_pt_p = transform(R_down @ axis_angle(rng.standard_normal(3), rng.uniform(0.0, 0.5)), tip_pt)
+        T_b_body = transform(axis_angle(rng.standard_normal(3), 1.3), rng.standard_normal(3))
+        T_b_p = T_b_body @ T_body_pt @ T_pt_p
+        out = np.empty(8)
+        kernels.skin_truth(skin.A, skin.b, skin.c, T_body_pt, T_pt_p, T_b_body, T_b_p[:3, :3], 4, out)
+        X, N, _ = _reference_foot(skin, (T_body_pt @ T_pt_p)[:3, 3][None], 4)
+        normal_b = T_b_body[:3, :3] @ N[0]
+        assert out[:3] == pytest.approx(normal_b, rel=0.0, abs=1e-15)
+        assert out[3:6] == pytest.approx(T_b_body[:3, :3] @ X[0] + T_b_body[:3, 3], rel=0.0, abs=1e-15)
+        assert out[6:] == pytest.approx(truth_angles(T_b_p[:3, :3], normal_b), rel=0.0, abs=1e-13)
+
+
+def test_compose_and_breathing_motion_are_the_matrix_products() -> None:
+    rng = np.random.default_rng(9)
+    A = transform(axis_angle(rng.standard_normal(3), 0.7), rng.standard_normal(3))
+    B = transform(axis_angle(rng.standard_normal(3), 1.9), rng.standard_normal(3))
+    out = np.empty((4, 4))
+    kernels.compose(A, B, out)
+    assert out == pytest.approx(A @ B, rel=0.0, abs=1e-15)
+    a, lift = -0.04, 0.009
+    c, s = math.cos(a), math.sin(a)
+    M = np.array([[1.0, 0, 0, 0], [0, c, -s, 0], [0, s, c, lift], [0, 0, 0, 1.0]])
+    kernels.breathing_motion(A, c, s, lift, out)
+    assert out == pytest.approx(A @ M, rel=0.0, abs=1e-15)
+
+
+def test_may_touch_is_the_footprint_and_first_order_distance_gate() -> None:
+    rng = np.random.default_rng(10)
+    ax, ay, az = np.diag(SHAPES["ellipsoid"].quadric.A)
+    hx, hy, reach = 0.15, 0.25, 0.05
+    answers = set()
+    for _ in range(500):
+        x, y, z = rng.uniform([-0.25, -0.35, -0.02], [0.25, 0.35, 0.12])
+        inside = abs(x) <= hx + reach and abs(y) <= hy + reach
+        f = ax * x * x + ay * y * y + az * z * z + z
+        grad = math.sqrt((2 * ax * x) ** 2 + (2 * ay * y) ** 2 + (2 * az * z + 1.0) ** 2)
+        expected = inside and f / grad <= reach
+        assert kernels.may_touch(np.array([x, y, z]), ax, ay, az, hx, hy, reach) == expected
+        answers.add((inside, expected))
+    assert answers == {(False, False), (True, False), (True, True)}  # every branch was taken
