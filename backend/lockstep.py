@@ -339,9 +339,12 @@ class Lockstep:
         worker = self.worker
         snap = twin.snapshot() if worker is not None else None
         if camera_due:
+            due = t + self.cfg.perception_latency_s
             with _worker_errors():
-                item = worker.submit("camera", snap) if worker is not None else twin.camera_frames()
-            self._pending_camera.append((t + self.cfg.perception_latency_s, item))
+                item = (
+                    worker.submit("camera", snap, due_s=due) if worker is not None else twin.camera_frames()
+                )
+            self._pending_camera.append((due, item))
             self._next_camera += 1.0 / twin.camera_hz
             if worker is None:
                 w1 = clock()
@@ -349,9 +352,10 @@ class Lockstep:
                 w0 = w1
         if bmode_due:
             truth_tilt = twin.truth().tilt_rad
+            due = t + self.cfg.bmode_latency_s
             with _worker_errors():
-                item = worker.submit("bmode", snap) if worker is not None else twin.bmode()
-            self._pending_bmode.append((t + self.cfg.bmode_latency_s, truth_tilt, item))
+                item = worker.submit("bmode", snap, due_s=due) if worker is not None else twin.bmode()
+            self._pending_bmode.append((due, truth_tilt, item))
             self._next_bmode += 1.0 / twin.bmode_hz
             if worker is None:
                 cost["bmode_render"] += clock() - w0

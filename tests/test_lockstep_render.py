@@ -144,3 +144,55 @@ def test_render_options_are_checked():
         LockstepConfig(bmode_latency_s=-0.01)
     with pytest.raises(LockstepError, match=r"render_timeout_s 0\.0 must be > 0"):
         LockstepConfig(render_timeout_s=0.0)
+
+
+def test_the_worker_serves_the_request_due_first_and_keeps_each_kind_in_order():
+    import multiprocessing
+
+    from drivers.twin.render_worker import _Server
+    from drivers.twin.twin import Snapshot
+
+    here, there = multiprocessing.Pipe(duplex=True)
+    server = _Server(there, twin=None)
+    snap = Snapshot(0.0, np.eye(4), np.eye(4), 0.0)
+    # (kind, id, due): B-mode 0 is due after camera 1; camera 3 is due before B-mode 2 but after camera 1;
+    # B-mode 4 is due before camera 5, which must still wait for camera 3 before it
+    sent = [("bmode", 0, 0.040), ("camera", 1, 0.015), ("bmode", 2, 0.060), ("camera", 3, 0.048)]
+    sent += [("bmode", 4, 0.020), ("camera", 5, 0.070)]
+    for kind, request, due in sent:
+        here.send(("render", kind, request, snap, due, []))
+    order = [server.next_request()[:2] for _ in sent]
+    assert order == [("camera", 1), ("bmode", 0), ("camera", 3), ("bmode", 2), ("bmode", 4), ("camera", 5)]
+    here.send(("render", "camera", 6, snap, 0.1, []))
+    here.send(("render", "bmode", 7, snap, 0.1, []))  # a tie: the one submitted first
+    assert [server.next_request()[:2] for _ in range(2)] == [("camera", 6), ("bmode", 7)]
+    here.close()
+    there.close()
+
+
+def test_frames_rendered_by_deadline_equal_the_inline_frames():
+    from drivers.twin.render_worker import RenderWorker, RenderWorkerError
+
+    twin = Twin(load_scenario("abdomen", ["seed=5"]))
+    twin.place_probe(standoff_m=0.0)
+    inline = Twin(load_scenario("abdomen", ["seed=5"]))
+    inline.place_probe(standoff_m=0.0)
+    with RenderWorker(twin.scenario, twin.calibration, timeout_s=60.0) as worker:
+        snap = twin.snapshot()
+        with pytest.raises(RenderWorkerError, match=r"due_s -1\.0 for the camera request must be a finite"):
+            worker.submit("camera", snap, due_s=-1.0)
+        requests = []
+        for _ in range(6):  # B-mode requests due late, camera requests due early, interleaved
+            snap = twin.snapshot()
+            requests.append(("bmode", snap, worker.submit("bmode", snap, due_s=snap.t + 0.5)))
+            requests.append(("camera", snap, worker.submit("camera", snap, due_s=snap.t + 0.015)))
+            twin.step(0.01, np.zeros(7))
+        got = {request: worker.result(request) for _, _, request in reversed(requests)}
+    for kind, snap, request in requests:
+        if kind == "camera":
+            for a, b in zip(got[request], inline.camera_frames(at=snap)):
+                assert np.array_equal(a.depth, b.depth) and np.array_equal(a.color, b.color)
+                assert (a.seq, a.stamp_s) == (b.seq, b.stamp_s)
+        else:
+            b = inline.bmode(at=snap)
+            assert np.array_equal(got[request].pixels, b.pixels) and got[request].seq == b.seq

@@ -153,11 +153,7 @@ def test_colours_separate_skin_table_and_housing() -> None:
     assert np.quantile(s[skin], 0.02) > 0.2 and np.median(v[skin]) > 0.6
     assert np.quantile(s[housing], 0.98) < 0.1 and np.median(v[housing]) > 0.7
     assert np.quantile(v[table | (label == LABEL_NONE)], 0.98) < 0.35
-    # the texture is fixed on the skin: the same skin point keeps its brightness as the probe moves
-    tex = tw.cameras["left"].texture
-    xs = np.full((1, 4), 0.01, dtype=np.float32)
-    assert np.array_equal(tex.sample(xs, xs), tex.sample(xs.copy(), xs.copy()))
-    assert tex.image.std() > 0.02
+    assert tw.cameras["left"].texture.image.std() > 0.02  # (its look-up: test_twin_kernels)
 
 
 def test_intrinsics_and_unknown_mounting_errors() -> None:

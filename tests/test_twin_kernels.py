@@ -315,3 +315,163 @@ def test_may_touch_is_the_footprint_and_first_order_distance_gate() -> None:
         assert kernels.may_touch(np.array([x, y, z]), ax, ay, az, hx, hy, reach) == expected
         answers.add((inside, expected))
     assert answers == {(False, False), (True, False), (True, True)}  # every branch was taken
+
+
+# --------------------------------------------------------------------------------------------------
+# the simulated D405's pixel passes against the numpy/OpenCV statements of the same float32 formulas
+
+
+def _numpy_rays(skin, W, c, D, t_housing):
+    """camera_rays written as whole-array float32 numpy statements."""
+    inf = np.float32(np.inf)
+    Px, Py, Pz = (D[0] * W[k, 0] + D[1] * W[k, 1] + D[2] * W[k, 2] for k in range(3))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if skin == kernels.SKIN_INSIDE:
+            t_skin = np.full_like(Pz, inf)
+        elif skin == kernels.SKIN_PLANE:
+            t_skin = c[kernels.RAY_MINUS_OZ] / Pz
+            t_skin[Pz >= 0] = inf
+        else:
+            bq = Pz * c[kernels.RAY_BZ]
+            aq = (Pz * Pz) * c[kernels.RAY_AZ]
+            for b, a, P in ((kernels.RAY_BX, kernels.RAY_AX, Px), (kernels.RAY_BY, kernels.RAY_AY, Py)):
+                if c[a] != 0:
+                    bq = bq + P * c[b]
+                    aq = aq + (P * P) * c[a]
+            disc = bq * bq - c[kernels.RAY_4C] * aq
+            qq = (np.sqrt(disc) - bq) * np.float32(0.5)
+            t_skin = np.minimum(qq / aq, c[kernels.RAY_C] / qq)
+            t_skin[(disc < 0) | (bq >= 0)] = inf
+        x = Px * t_skin + c[kernels.RAY_OX]
+        y = Py * t_skin + c[kernels.RAY_OY]
+        off = (np.abs(x) > c[kernels.RAY_HALF_X]) | (np.abs(y) > c[kernels.RAY_HALF_Y])
+        if c[kernels.RAY_BELOW_TABLE]:
+            off |= Pz * t_skin + c[kernels.RAY_OZ] < c[kernels.RAY_TABLE_Z]
+        t_skin[off] = inf
+        t_table = c[kernels.RAY_TABLE_NUM] / (D[0] * W[3, 0] + D[1] * W[3, 1] + D[2] * W[3, 2])
+        t_table[~(t_table > 0)] = inf
+    t = np.minimum(t_skin, t_table)
+    label = np.where(t_skin <= t_table, kernels.LABEL_SKIN, kernels.LABEL_TABLE).astype(np.uint8)
+    label[t_housing < t] = kernels.LABEL_HOUSING
+    t = np.minimum(t, t_housing)
+    label[t == inf] = kernels.LABEL_NONE
+    return t, label, x, y
+
+
+def _ray_case(rng: np.random.Generator, skin: int, n: int):
+    """Random rays (some exactly parallel to the table or the plane) and frame coefficients."""
+    D = rng.uniform(-0.8, 0.8, (3, n)).astype(np.float32)
+    D[2] = rng.uniform(0.3, 1.0, n)
+    D[:, :8] = [
+        [0.3, -0.2, 0.0, 0.1, 0.5, -0.5, 0.0, 0.2],
+        [0.1, 0.0, 0.4, -0.3, 0.0, 0.2, 0.0, 0.1],
+        [0.0] * 8,
+    ]
+    R = axis_angle(rng.normal(size=3), rng.uniform(2.5, 3.1))  # looking down, more or less
+    W = np.vstack([R, R[2]]).astype(np.float32)
+    alpha = (
+        (0.0, 0.0, 0.0) if skin == kernels.SKIN_PLANE else (rng.uniform(1, 6), rng.choice([0.0, 2.0]), 1.5)
+    )
+    o = rng.uniform(-0.05, 0.05, 3) + np.array([0.0, 0.0, 0.15])
+    cq = alpha[0] * o[0] ** 2 + alpha[1] * o[1] ** 2 + alpha[2] * o[2] ** 2 + o[2]
+    c = np.zeros(kernels.RAY_COEFFICIENTS, dtype=np.float32)
+    c[[kernels.RAY_OX, kernels.RAY_OY, kernels.RAY_OZ]] = o
+    c[kernels.RAY_BZ], c[kernels.RAY_AZ] = 2 * alpha[2] * o[2] + 1, alpha[2]
+    c[kernels.RAY_BX], c[kernels.RAY_AX] = 2 * alpha[0] * o[0], alpha[0]
+    c[kernels.RAY_BY], c[kernels.RAY_AY] = 2 * alpha[1] * o[1], alpha[1]
+    c[kernels.RAY_4C], c[kernels.RAY_C], c[kernels.RAY_MINUS_OZ] = 4 * cq, cq, -o[2]
+    c[kernels.RAY_HALF_X], c[kernels.RAY_HALF_Y], c[kernels.RAY_TABLE_Z] = 0.12, 0.09, -0.05
+    c[kernels.RAY_TABLE_NUM] = -0.05 - o[2]
+    c[kernels.RAY_BELOW_TABLE] = float(any(alpha))
+    t_housing = np.where(rng.random(n) < 0.1, rng.uniform(0.02, 0.3, n), np.inf).astype(np.float32)
+    return W, c, D, t_housing
+
+
+@pytest.mark.parametrize("skin", [kernels.SKIN_INSIDE, kernels.SKIN_PLANE, kernels.SKIN_QUADRIC])
+def test_camera_rays_are_bit_identical_to_the_numpy_statements(skin: int) -> None:
+    rng = np.random.default_rng(40 + skin)
+    n = 5000
+    W, c, D, t_housing = _ray_case(rng, skin, n)
+    t, label, x, y = (
+        np.empty(n, np.float32),
+        np.empty(n, np.uint8),
+        np.empty(n, np.float32),
+        np.empty(n, np.float32),
+    )
+    kernels.camera_rays(skin, W, c, D, t_housing, t, label, x, y)
+    t_ref, label_ref, x_ref, y_ref = _numpy_rays(skin, W, c, D, t_housing)
+    assert np.array_equal(t, t_ref) and np.array_equal(label, label_ref)
+    assert np.array_equal(x, x_ref, equal_nan=True) and np.array_equal(y, y_ref, equal_nan=True)
+    if skin == kernels.SKIN_INSIDE:
+        assert not np.any(label == kernels.LABEL_SKIN)
+    else:  # every case occurs: skin, table, housing and nothing
+        assert set(np.unique(label)) == {0, 1, 2, 3}
+
+
+def test_camera_colour_is_bit_identical_to_the_opencv_statements() -> None:
+    import cv2
+
+    rng = np.random.default_rng(44)
+    n, ny, nx = 6000, 40, 50
+    t = rng.uniform(0.0, 0.6, n).astype(np.float32)
+    t[:50] = np.inf
+    label = rng.integers(0, 4, n).astype(np.uint8)
+    label[:50] = kernels.LABEL_NONE
+    tex_map = np.array([-0.02, -0.015, 1000.0], dtype=np.float32)
+    x = rng.uniform(-0.03, 0.04, n).astype(np.float32)  # partly off the texture
+    y = rng.uniform(-0.02, 0.03, n).astype(np.float32)
+    x[50:60], y[60:70] = np.nan, np.inf
+    x[70:80] = (np.arange(10) + 0.5) / 1000.0 - 0.02  # texel centres' midpoints: rounding half to even
+    noise = rng.standard_normal(n).astype(np.float32)
+    texture = rng.uniform(0.5, 1.5, (ny, nx)).astype(np.float32)
+    palette = rng.integers(0, 256, (4, 3)).astype(np.uint8)
+    palette[1] = 255  # saturates
+    color = np.empty((n, 3), np.uint8)
+    kernels.camera_colour(t, label, x, y, noise, texture, tex_map, palette, color)
+    with np.errstate(invalid="ignore"):
+        gain = np.clip(np.float32(1.32) - np.float32(1.2) * t, 0.6, 1.15)
+    gain *= np.float32(1.0) + np.float32(0.02) * noise
+    mx = ((x - tex_map[0]) * tex_map[2]).reshape(1, n)
+    my = ((y - tex_map[1]) * tex_map[2]).reshape(1, n)
+    tex = cv2.remap(texture, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0)
+    np.multiply(gain, tex.ravel(), out=gain, where=label == kernels.LABEL_SKIN)
+    g8 = (gain * np.float32(128.0)).astype(np.uint8).reshape(1, n)
+    lut = np.zeros((256, 3), np.uint8)
+    lut[:4] = palette
+    ref = [
+        cv2.multiply(cv2.LUT(label.reshape(1, n), np.ascontiguousarray(lut[:, k])), g8, scale=1 / 128)
+        for k in range(3)
+    ]
+    assert np.array_equal(color, np.stack(ref, axis=-1)[0])
+    assert np.any(color == 255)
+
+
+@pytest.mark.parametrize("holes", [False, True])
+def test_camera_depth_is_bit_identical_to_the_numpy_statements(holes: bool) -> None:
+    rng = np.random.default_rng(45)
+    n = 6000
+    z = rng.uniform(0.0, 0.7, n).astype(np.float32)
+    z[:20], z[20:30] = np.inf, np.nan
+    noise = rng.standard_normal(n).astype(np.float32)
+    noise[:5] = 0.0  # inf · 0
+    field = rng.random(n, dtype=np.float32) if holes else np.empty(0, np.float32)
+    gain, max_z, min_z, thr = np.float32(0.02), np.float32(0.5), np.float32(0.07), np.float32(0.2)
+    depth = np.empty(n, np.uint16)
+    kernels.camera_depth(z, noise, gain, max_z, min_z, field, thr, np.float32(1e4), depth)
+    Z = z.copy()
+    with np.errstate(invalid="ignore"):
+        Z += gain * Z * Z * noise
+    Z[~(Z <= max_z)] = 0.0
+    Z[Z < min_z] = 0.0
+    if holes:
+        Z[field < thr] = 0.0
+    assert np.array_equal(depth, (Z * np.float32(1e4) + np.float32(0.5)).astype(np.uint16))
+    assert (np.count_nonzero(depth) < 0.9 * np.count_nonzero((z <= max_z) & (z >= min_z))) == holes
+
+
+def test_camera_kernels_have_one_float32_signature_and_refuse_float64() -> None:
+    for kernel in (kernels.camera_rays, kernels.camera_colour, kernels.camera_depth):
+        assert len(kernel.signatures) == 1, kernel
+    z = np.zeros(4)
+    with pytest.raises(TypeError):
+        kernels.camera_depth(z, z, 0.0, 1.0, 0.0, z, 0.0, 1e4, np.zeros(4, np.uint16))

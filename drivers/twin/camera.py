@@ -2,9 +2,11 @@
 probe housing, with D405-like artefacts, and a registered colour image.
 
 Per frame: the pixel rays (fixed in the camera) are turned into the patient frame {pt}, intersected
-with the skin quadric (closed form, all pixels at once), clipped to the body footprint, then with the
-table plane and the probe housing (a cylinder around the probe axis, constant in the image, computed
-once).
+with the skin quadric (closed form), clipped to the body footprint, then with the table plane and the
+probe housing (a cylinder around the probe axis, constant in the image, computed once). The per-pixel
+work runs in three compiled passes (:mod:`drivers.twin.kernels`: rays, colour, depth artefacts); the
+flying pixels (sparse, at label edges) and the hole field (drawn from the frame's generator) are
+numpy/OpenCV between them.
 Artefacts in order: flying pixels beside depth jumps, depth noise σ_z = σ₀·(z / 0.1 m)², quantisation
 to the 0.1 mm depth unit, min-Z of the mode and the maximum range (depth 0), blob-shaped holes.
 Colour: skin in a warm tone with a texture fixed on the skin, the table dark grey-blue, the housing
@@ -21,6 +23,11 @@ import cv2
 import numpy as np
 
 from bus.messages import RgbdFrame
+from drivers.twin import kernels
+from drivers.twin.kernels import LABEL_HOUSING as LABEL_HOUSING  # what a pixel shows, LABEL_*
+from drivers.twin.kernels import LABEL_NONE as LABEL_NONE
+from drivers.twin.kernels import LABEL_SKIN as LABEL_SKIN
+from drivers.twin.kernels import LABEL_TABLE as LABEL_TABLE
 
 if TYPE_CHECKING:  # the scenario module imports the mode table from here
     from drivers.twin.body import SceneGeometry
@@ -49,8 +56,6 @@ D405_MODES: dict[str, D405Mode] = {
     "480x270": D405Mode(480, 270, 0.045, _FAST),
     "424x240": D405Mode(424, 240, 0.040, _FAST),
 }
-
-LABEL_NONE, LABEL_SKIN, LABEL_TABLE, LABEL_HOUSING = 0, 1, 2, 3
 
 
 def d405_intrinsics(mode: D405Mode, principal_offset_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
@@ -93,23 +98,16 @@ class SkinTexture:
         tex /= max(float(tex.std()), 1e-6)
         #: (ny, nx) float32 brightness; texel (i, j) covers x = x0 + j·res, y = y0 + i·res
         self.image = np.clip(1.0 + amplitude * tex, 0.5, 1.5).astype(np.float32)
-
-    def sample(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Brightness (H, W) float32 at {pt} coordinates x, y (H, W) float32 (an image's pixels); 1.0
-        off the footprint and at non-finite coordinates."""
-        mx = (x - np.float32(self.x0)) * np.float32(1.0 / self.res)
-        my = (y - np.float32(self.y0)) * np.float32(1.0 / self.res)
-        return cv2.remap(
-            self.image, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=1.0
-        )
+        #: (3,) float32 (x0, y0, 1/res): texel coordinates (x − x0)/res, (y − y0)/res
+        self.texel_map = np.array([self.x0, self.y0, 1.0 / res], dtype=np.float32)
 
 
 class D405:
     """One simulated D405 rigidly mounted on the probe at ``T_p_c`` (4, 4) (its true pose in {p}).
 
     The pixel rays are constant in {p}; per frame they are turned into the patient frame {pt}, where
-    the skin quadric is diagonal, with three element-wise combinations of their components (no large
-    matrix products), and intersected there in closed form.
+    the skin quadric is diagonal, and intersected there in closed form (``kernels.camera_rays``, from
+    the frame's coefficients that :meth:`_rays` computes in float64 and rounds to float32).
     """
 
     NOISE_BANK = 1 << 20  # standard normals drawn once; each frame reads a random window
@@ -142,18 +140,17 @@ class D405:
         D_cam = np.stack([np.tile(u, H), np.repeat(v, W), np.ones(W * H)])
         # ray directions in {p} (fixed: the camera is rigid on the probe); t along them is the depth z
         D = self.T_p_c[:3, :3] @ D_cam
-        self._D = [np.ascontiguousarray(D[i], dtype=np.float32) for i in range(3)]
+        self._D = np.ascontiguousarray(D, dtype=np.float32)  # (3, N)
         self._o = self.T_p_c[:3, 3].copy()
         self._t_housing = self._housing_depth(D, housing)
         palette = np.array(
             [np.array(cfg.background_rgb) * 0.6, cfg.skin_rgb, cfg.background_rgb, cfg.housing_rgb]
         )
-        lut = np.zeros((256, 3), dtype=np.uint8)  # label -> RGB base colour
-        lut[:4] = np.round(palette).astype(np.uint8)
-        self._luts = [np.ascontiguousarray(lut[:, c]).reshape(1, 256) for c in range(3)]  # one per channel
+        self._palette = np.round(palette).astype(np.uint8)  # (4, 3) label -> RGB base colour
         self._noise = rng.standard_normal(self.NOISE_BANK + W * H, dtype=np.float32)
         self._hole_grid = (math.ceil(H / cfg.hole_size_px) + 1, math.ceil(W / cfg.hole_size_px) + 1)
         self._hole_threshold = self._calibrate_holes(rng)
+        self._no_holes = np.empty(0, dtype=np.float32)
 
     def _housing_depth(self, D: np.ndarray, h: Housing) -> np.ndarray:
         o = self._o
@@ -180,13 +177,36 @@ class D405:
         )
         return float(np.quantile(field, self.cfg.hole_fraction))
 
-    def _lin(self, w: np.ndarray) -> np.ndarray:
-        """w · ray for every pixel, (N,) float32."""
-        Dx, Dy, Dz = self._D
-        out = Dx * np.float32(w[0])
-        out += Dy * np.float32(w[1])
-        out += Dz * np.float32(w[2])
-        return out
+    def _rays(self, T_body_p: np.ndarray, scene: SceneGeometry) -> tuple[int, np.ndarray, np.ndarray]:
+        """The frame's ray-casting inputs for :mod:`drivers.twin.kernels`: (skin case SKIN_*, W (4, 3)
+        float32 rows turning a ray in {p} into {pt} and onto the table normal, c (RAY_COEFFICIENTS,)
+        float32)."""
+        T_pt_p = scene.T_pt_body @ T_body_p
+        R = T_pt_p[:3, :3]
+        ox, oy, oz = (R @ self._o + T_pt_p[:3, 3]).tolist()  # the camera in {pt}
+        ax, ay, az = scene.skin_alpha  # skin: ax x² + ay y² + az z² + z = 0
+        cq = ax * ox * ox + ay * oy * oy + az * oz * oz + oz
+        if cq <= 0:
+            skin = kernels.SKIN_INSIDE  # the camera is inside the body: it sees nothing
+        elif ax == ay == az == 0.0:
+            skin = kernels.SKIN_PLANE
+        else:
+            skin = kernels.SKIN_QUADRIC
+        n, d = scene.table_n_pt, scene.table_d_pt  # the table plane n·x = d in {pt} (still in {b})
+        W = np.empty((4, 3), dtype=np.float32)
+        W[:3] = R
+        W[3] = R[2] if (n[0] == 0.0 and n[1] == 0.0 and n[2] == 1.0) else R.T @ n
+        c = np.empty(kernels.RAY_COEFFICIENTS, dtype=np.float32)
+        c[kernels.RAY_OX], c[kernels.RAY_OY], c[kernels.RAY_OZ] = ox, oy, oz
+        c[kernels.RAY_BZ], c[kernels.RAY_AZ] = 2 * az * oz + 1, az
+        c[kernels.RAY_BX], c[kernels.RAY_AX] = 2 * ax * ox, ax
+        c[kernels.RAY_BY], c[kernels.RAY_AY] = 2 * ay * oy, ay
+        c[kernels.RAY_4C], c[kernels.RAY_C], c[kernels.RAY_MINUS_OZ] = 4.0 * cq, cq, -oz
+        c[kernels.RAY_HALF_X], c[kernels.RAY_HALF_Y] = scene.half_extent
+        c[kernels.RAY_TABLE_Z] = scene.table_z_pt
+        c[kernels.RAY_TABLE_NUM] = d - (n[0] * ox + n[1] * oy + n[2] * oz)
+        c[kernels.RAY_BELOW_TABLE] = 1.0 if (ax or ay or az) else 0.0
+        return skin, W, c
 
     def ray_depth(
         self, T_body_p: np.ndarray, scene: SceneGeometry
@@ -194,53 +214,10 @@ class D405:
         """Noise-free ray casting. Returns (t (N,) depth along the optical axis, inf where nothing is hit;
         label (N,) uint8 of LABEL_*; x_pt, y_pt (N,) {pt} coordinates where each ray meets the skin's
         surface, NaN or inf where it does not)."""
-        f32 = np.float32
-        inf = f32(np.inf)
-        T_pt_p = scene.T_pt_body @ T_body_p
-        R = T_pt_p[:3, :3]
-        ox, oy, oz = (R @ self._o + T_pt_p[:3, 3]).tolist()  # the camera in {pt}
-        Px, Py, Pz = self._lin(R[0]), self._lin(R[1]), self._lin(R[2])  # the rays in {pt}
-        ax, ay, az = scene.skin_alpha  # skin: ax x² + ay y² + az z² + z = 0
-        cq = ax * ox * ox + ay * oy * oy + az * oz * oz + oz
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            if cq <= 0:  # the camera is inside the body: it sees nothing
-                t_skin = np.full_like(Pz, inf)
-            elif ax == ay == az == 0.0:
-                t_skin = f32(-oz) / Pz
-                t_skin[Pz >= 0] = inf
-            else:
-                bq = Pz * f32(2 * az * oz + 1)
-                aq = (Pz * Pz) * f32(az)
-                for a, o_k, P in ((ax, ox, Px), (ay, oy, Py)):
-                    if a != 0.0:
-                        bq += P * f32(2 * a * o_k)
-                        aq += (P * P) * f32(a)
-                disc = bq * bq
-                disc -= f32(4.0 * cq) * aq
-                qq = np.sqrt(disc)  # NaN where disc < 0: those rays miss and are set to inf below
-                qq -= bq
-                qq *= f32(0.5)  # > 0 on every ray that enters (bq < 0): the stable root formula
-                t_skin = np.minimum(qq / aq, f32(cq) / qq)
-                t_skin[(disc < 0) | (bq >= 0)] = inf
-            x_pt = Px * t_skin + f32(ox)
-            y_pt = Py * t_skin + f32(oy)
-            hx, hy = scene.half_extent
-            off = (np.abs(x_pt) > hx) | (np.abs(y_pt) > hy)
-            if ax or ay or az:
-                off |= Pz * t_skin + f32(oz) < scene.table_z_pt
-            t_skin[off] = inf
-            # the table plane n·x = d in {pt} (it stays still in {b} while {pt} breathes)
-            n, d = scene.table_n_pt, scene.table_d_pt
-            den = Pz if (n[0] == 0.0 and n[1] == 0.0 and n[2] == 1.0) else self._lin(R.T @ n)
-            t_table = f32(d - (n[0] * ox + n[1] * oy + n[2] * oz)) / den
-            t_table[~(t_table > 0)] = inf
-        skin_first = t_skin <= t_table
-        t = np.minimum(t_skin, t_table)  # neither holds NaN
-        label = np.uint8(LABEL_TABLE) - skin_first.view(np.uint8)  # LABEL_SKIN where the skin is nearer
-        housing = self._t_housing < t
-        np.minimum(t, self._t_housing, out=t)
-        label[housing] = LABEL_HOUSING
-        label[t == inf] = LABEL_NONE
+        N = self.mode.width * self.mode.height
+        t, x_pt, y_pt = (np.empty(N, dtype=np.float32) for _ in range(3))
+        label = np.empty(N, dtype=np.uint8)
+        kernels.camera_rays(*self._rays(T_body_p, scene), self._D, self._t_housing, t, label, x_pt, y_pt)
         return t, label, x_pt, y_pt
 
     def render(self, seq: int, stamp_s: float, T_body_p: np.ndarray, scene: SceneGeometry) -> RgbdFrame:
@@ -249,43 +226,42 @@ class D405:
         W, H = mode.width, mode.height
         N = W * H
         rng = np.random.default_rng(np.random.SeedSequence([self._seed, 301, self._index, seq]))
-        t, label, x_pt, y_pt = self.ray_depth(T_body_p, scene)
         start = int(rng.integers(0, self.NOISE_BANK))
         noise = self._noise[start : start + N]
-        # colour (before depth artefacts: the imager sees colour where depth drops out); the gain
-        # dims with distance (and bottoms out where nothing is hit) and carries the sensor noise
-        with np.errstate(invalid="ignore"):
-            gain = np.float32(1.32) - np.float32(1.2) * t
-        np.clip(gain, 0.6, 1.15, out=gain)
-        gain *= np.float32(1.0) + np.float32(0.02) * noise
-        tex = self.texture.sample(x_pt.reshape(H, W), y_pt.reshape(H, W)).ravel()
-        np.multiply(gain, tex, out=gain, where=label == LABEL_SKIN)
-        g8 = (gain * np.float32(128.0)).astype(np.uint8).reshape(H, W)  # gain <= 1.15 · 1.5 · 1.1 < 2
-        label2d = label.reshape(H, W)
-        color = cv2.merge([cv2.multiply(cv2.LUT(label2d, lut), g8, scale=1.0 / 128.0) for lut in self._luts])
-        # depth
-        Z = t.reshape(H, W)
+        # colour (before the depth artefacts: the imager sees colour where depth drops out)
+        t, label, x_pt, y_pt = self.ray_depth(T_body_p, scene)
+        color = np.empty((H, W, 3), dtype=np.uint8)
+        tex = self.texture
+        kernels.camera_colour(
+            t, label, x_pt, y_pt, noise, tex.image, tex.texel_map, self._palette, color.reshape(N, 3)
+        )
         if cfg.flying_pixel_fraction > 0:
-            self._flying_pixels(Z, label.reshape(H, W), rng)
-        with np.errstate(invalid="ignore"):
-            Z += np.float32(cfg.depth_noise_m / REFERENCE_DEPTH_M**2) * Z * Z * noise.reshape(H, W)
-        # outside [min-Z, max range] (and inf / NaN) reads 0
-        Z[~(Z <= np.float32(cfg.max_range_m))] = 0.0
-        Z[Z < np.float32(mode.min_z_m)] = 0.0
+            self._flying_pixels(t.reshape(H, W), label.reshape(H, W), rng)
         if self._hole_threshold >= 0.0:
             field = cv2.resize(
                 rng.random(self._hole_grid, dtype=np.float32), (W, H), interpolation=cv2.INTER_LINEAR
-            )
-            Z[field < np.float32(self._hole_threshold)] = 0.0
-        Z *= np.float32(1.0 / DEPTH_SCALE_M)
-        Z += np.float32(0.5)
+            ).ravel()
+        else:
+            field = self._no_holes
+        depth = np.empty((H, W), dtype=np.uint16)
+        kernels.camera_depth(
+            t,
+            noise,
+            np.float32(cfg.depth_noise_m / REFERENCE_DEPTH_M**2),
+            np.float32(cfg.max_range_m),
+            np.float32(mode.min_z_m),
+            field,
+            np.float32(self._hole_threshold),
+            np.float32(1.0 / DEPTH_SCALE_M),
+            depth.reshape(N),
+        )
         return RgbdFrame(
             camera_id=self.camera_id,
             seq=seq,
             stamp_s=stamp_s,
             depth_scale_m=DEPTH_SCALE_M,
             K=self.K.copy(),
-            depth=Z.astype(np.uint16),
+            depth=depth,
             color=color,
         )
 

@@ -1,14 +1,22 @@
-"""Compiled inner loops of the twin's physics step and its truth read-out (numba, compiled once and
-cached on disk).
+"""Compiled inner loops of the twin's physics step, its truth read-out and its cameras' pixel passes
+(numba, compiled once and cached on disk).
 
 Each physics step of the twin used to spend most of its time in the per-call overhead of dozens of
 small numpy operations on a few dozen numbers. These kernels do that arithmetic in one call each,
 with the same formulas and the same order of operations as the numpy code they replace (sums over
 sample points and BLAS's small products may round differently in the last bit).
 
-Every kernel has one explicit signature on float64 C-contiguous arrays, so one compilation serves all
-calls and a wrongly typed argument raises ``TypeError`` instead of compiling a second version. The
-first use on a fresh install compiles them (a few seconds, then cached next to this module).
+Every kernel has one explicit signature on float64 C-contiguous arrays (the camera kernels: float32,
+the images' type), so one compilation serves all calls and a wrongly typed argument raises
+``TypeError`` instead of compiling a second version. The first use on a fresh install compiles them
+(a few seconds, then cached next to this module).
+
+The camera kernels (``camera_rays``, ``camera_colour``, ``camera_depth``) replace whole-image numpy
+passes with one loop over the pixels each, doing the same float32 operations in the same order, so
+the images are bit-identical to the numpy formulation. They use numba's numpy error model (a float
+division by zero gives ±inf or NaN, as in numpy, and no per-division check stops the loop from
+vectorising) and state their conditions as selects rather than branches where that lets the loop
+vectorise.
 
 Skin shapes (codes ``PLANE``, ``CYLINDER``, ``ELLIPSOID``) are described by ``geom`` (4,):
 ``[αx, αy, αz, radius]`` of ``f = αx·x² + αy·y² + αz·z² + z`` (the ellipsoid) or the radius (m) of the
@@ -409,3 +417,160 @@ def may_touch(tip_pt, ax, ay, az, half_x, half_y, reach):
     gx, gy, gz = 2 * ax * x, 2 * ay * y, 2 * az * z + 1.0
     grad = math.sqrt(gx * gx + gy * gy + gz * gz)
     return f / grad <= reach
+
+
+# --------------------------------------------------------------------------------------------------
+# the simulated D405's per-pixel passes (float32, as the camera's numpy formulation computed them)
+
+SKIN_INSIDE = 0  # the camera is inside the body: no ray meets the skin
+SKIN_PLANE = 1  # the skin is the plane z = 0 of {pt}
+SKIN_QUADRIC = 2  # the skin is αx·x² + αy·y² + αz·z² + z = 0 in {pt}
+
+# the ray coefficients c (float32), each the float32 rounding of a float64 value of the frame
+RAY_OX, RAY_OY, RAY_OZ = 0, 1, 2  # the camera in {pt} (m)
+RAY_BZ, RAY_AZ, RAY_BX, RAY_AX, RAY_BY, RAY_AY = 3, 4, 5, 6, 7, 8  # 2αz·oz + 1, αz, 2αx·ox, αx, 2αy·oy, αy
+RAY_4C, RAY_C, RAY_MINUS_OZ = 9, 10, 11  # 4·f(o), f(o), −oz
+RAY_HALF_X, RAY_HALF_Y, RAY_TABLE_Z = 12, 13, 14  # the footprint |x|, |y| and the table top under the body
+RAY_TABLE_NUM = 15  # d − n·o of the table plane n·x = d
+RAY_BELOW_TABLE = 16  # 1: a skin hit below the table top is off the body (a curved skin); 0: no such test
+RAY_COEFFICIENTS = 17
+
+LABEL_NONE, LABEL_SKIN, LABEL_TABLE, LABEL_HOUSING = 0, 1, 2, 3
+
+_F32 = numba.float32
+_F32_1D = numba.float32[::1]
+_F32_2D = numba.float32[:, ::1]
+_U8_1D = numba.uint8[::1]
+_INF32 = np.float32(np.inf)
+
+
+@numba.njit(
+    numba.void(numba.int64, _F32_2D, _F32_1D, _F32_2D, _F32_1D, _F32_1D, _U8_1D, _F32_1D, _F32_1D),
+    cache=True,
+    error_model="numpy",
+)
+def camera_rays(skin, W, c, D, t_housing, t, label, x, y):
+    """Noise-free ray casting of N pixel rays ``D`` (3, N) in {p}; writes depth ``t`` (N,) m along the
+    optical axis (inf: nothing hit), ``label`` (N,) LABEL_* of what each ray hits first, and ``x``,
+    ``y`` (N,) m in {pt} where it meets the skin's surface (NaN or inf where it does not).
+
+    skin: SKIN_*; W (4, 3): rows 0–2 turn a ray into {pt}, row 3 gives its component along the
+    table's normal; c (RAY_COEFFICIENTS,); t_housing (N,): each ray's depth at the probe housing (inf:
+    none). Every case is computed and the result selected, without branches, so that the loop
+    vectorises; the float32 operations are those of the formulas, in their order.
+    """
+    inf = _INF32
+    w00, w01, w02, w10, w11, w12 = W[0, 0], W[0, 1], W[0, 2], W[1, 0], W[1, 1], W[1, 2]
+    w20, w21, w22, w30, w31, w32 = W[2, 0], W[2, 1], W[2, 2], W[3, 0], W[3, 1], W[3, 2]
+    ox, oy, oz = c[RAY_OX], c[RAY_OY], c[RAY_OZ]
+    bz, az, bx, ax, by, ay = c[RAY_BZ], c[RAY_AZ], c[RAY_BX], c[RAY_AX], c[RAY_BY], c[RAY_AY]
+    c4, cq, minus_oz = c[RAY_4C], c[RAY_C], c[RAY_MINUS_OZ]
+    hx, hy, table_z, table_num = c[RAY_HALF_X], c[RAY_HALF_Y], c[RAY_TABLE_Z], c[RAY_TABLE_NUM]
+    use_x, use_y, below_table = ax != 0, ay != 0, c[RAY_BELOW_TABLE] != 0
+    plane, inside = skin == SKIN_PLANE, skin == SKIN_INSIDE
+    for i in range(D.shape[1]):
+        dx, dy, dz = D[0, i], D[1, i], D[2, i]
+        px = dx * w00 + dy * w01 + dz * w02
+        py = dx * w10 + dy * w11 + dz * w12
+        pz = dx * w20 + dy * w21 + dz * w22
+        # the quadric: aq t² + bq t + f(o) = 0, the x and y terms only where their α is not zero
+        bq = pz * bz
+        aq = (pz * pz) * az
+        bq_x = bq + px * bx
+        aq_x = aq + (px * px) * ax
+        bq = bq_x if use_x else bq
+        aq = aq_x if use_x else aq
+        bq_y = bq + py * by
+        aq_y = aq + (py * py) * ay
+        bq = bq_y if use_y else bq
+        aq = aq_y if use_y else aq
+        disc = bq * bq - c4 * aq
+        qq = (np.sqrt(disc) - bq) * np.float32(0.5)  # > 0 on every ray that enters (bq < 0)
+        r1 = qq / aq
+        r2 = cq / qq
+        t_quadric = r1 if (r1 <= r2) | (r1 != r1) else r2  # the smaller root, NaN if either is
+        t_quadric = inf if (disc < 0) | (bq >= 0) else t_quadric
+        t_plane = minus_oz / pz
+        t_plane = inf if pz >= 0 else t_plane
+        t_skin = t_plane if plane else t_quadric
+        t_skin = inf if inside else t_skin
+        xi = px * t_skin + ox
+        yi = py * t_skin + oy
+        off = (abs(xi) > hx) | (abs(yi) > hy) | (below_table & (pz * t_skin + oz < table_z))
+        t_skin = inf if off else t_skin
+        t_table = table_num / (dx * w30 + dy * w31 + dz * w32)
+        t_table = t_table if t_table > 0 else inf
+        skin_first = t_skin <= t_table
+        ti = t_skin if skin_first else t_table
+        li = np.uint8(LABEL_SKIN) if skin_first else np.uint8(LABEL_TABLE)
+        th = t_housing[i]
+        housing = th < ti
+        ti = th if housing else ti
+        li = np.uint8(LABEL_HOUSING) if housing else li
+        t[i] = ti
+        label[i] = np.uint8(LABEL_NONE) if ti == inf else li
+        x[i] = xi
+        y[i] = yi
+
+
+@numba.njit(
+    numba.void(
+        _F32_1D, _U8_1D, _F32_1D, _F32_1D, _F32_1D, _F32_2D, _F32_1D, numba.uint8[:, ::1], numba.uint8[:, ::1]
+    ),
+    cache=True,
+    error_model="numpy",
+)
+def camera_colour(t, label, x, y, noise, texture, tex_map, palette, color):
+    """The colour image ``color`` (N, 3) uint8 of N pixels from :func:`camera_rays`' ``t``, ``label``,
+    ``x``, ``y`` (N,).
+
+    Each pixel is ``palette`` (4, 3)[label] times a gain: ``1.32 − 1.2·t`` clipped to [0.6, 1.15],
+    times the sensor noise ``1 + 0.02·noise`` (N,), and on the skin times the ``texture`` (ny, nx)
+    brightness at texel ``(round((y − y0)/res), round((x − x0)/res))`` (rounded half to even; 1.0 off
+    the texture), where ``tex_map`` = (x0, y0, 1/res); the gain is truncated to 1/128 steps and the
+    product rounded half to even and saturated at 255.
+    """
+    ny, nx = texture.shape
+    x0, y0, inv_res = tex_map[0], tex_map[1], tex_map[2]
+    lo, hi = np.float32(0.6), np.float32(1.15)
+    shade = np.empty((4, 256, 3), dtype=np.uint8)  # label, gain in 1/128 steps -> colour
+    for li in range(4):
+        for g8 in range(256):
+            for j in range(3):
+                v = np.rint(np.float32(palette[li, j]) * np.float32(g8) * np.float32(1.0 / 128.0))  # exact
+                shade[li, g8, j] = np.uint8(v if v < 255 else 255)
+    for i in range(t.shape[0]):
+        li = label[i]
+        gain = np.float32(1.32) - np.float32(1.2) * t[i]
+        gain = lo if gain < lo else gain
+        gain = hi if gain > hi else gain
+        gain *= np.float32(1.0) + np.float32(0.02) * noise[i]
+        if li == LABEL_SKIN:
+            mx = np.rint((x[i] - x0) * inv_res)
+            my = np.rint((y[i] - y0) * inv_res)
+            if (mx >= 0) & (mx < nx) & (my >= 0) & (my < ny):  # false for NaN
+                gain *= texture[int(my), int(mx)]
+        g8 = np.int32(gain * np.float32(128.0)) & 255  # gain < 2 (1.15 · 1.5 · (1 + 0.02·noise)): no wrap
+        color[i, 0] = shade[li, g8, 0]
+        color[i, 1] = shade[li, g8, 1]
+        color[i, 2] = shade[li, g8, 2]
+
+
+@numba.njit(
+    numba.void(_F32_1D, _F32_1D, _F32, _F32, _F32, _F32_1D, _F32, _F32, numba.uint16[::1]),
+    cache=True,
+    error_model="numpy",
+)
+def camera_depth(z, noise, noise_gain, max_z, min_z, field, field_threshold, units_per_m, depth):
+    """The depth image of N pixels: ``depth`` (N,) uint16, ``units_per_m`` units per metre, rounded, from
+    ray depths ``z`` (N,) m plus the noise ``noise_gain·z²·noise`` (noise (N,)); 0 where the result is not
+    within [min_z, max_z] m or where ``field`` (N,) < ``field_threshold`` (holes; an empty ``field``:
+    none)."""
+    if field.shape[0] == 0:
+        field, field_threshold = z, -_INF32  # no pixel is below
+    for i in range(z.shape[0]):
+        zi = z[i]
+        zi += ((noise_gain * zi) * zi) * noise[i]
+        drop = ~(zi <= max_z) | (zi < min_z) | (field[i] < field_threshold)
+        zi = np.float32(0.0) if drop else zi
+        depth[i] = np.uint16(zi * units_per_m + np.float32(0.5))

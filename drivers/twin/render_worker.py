@@ -11,10 +11,14 @@ physics:
     frames = worker.result(request)                       # [left, right] RgbdFrame
 
 The worker builds its own :class:`~drivers.twin.twin.Twin` from the same scenario and calibration and
-renders the requests in the order they were submitted with ``Twin.camera_frames(at=snap)`` and
-``Twin.bmode(at=snap)``, so its frames are bit-identical to the ones the caller's twin would render
-in that order (the camera noise is drawn per (seed, camera, frame number); the B-mode simulator's
-generator is sequential).
+renders the requests with ``Twin.camera_frames(at=snap)`` and ``Twin.bmode(at=snap)``, each kind in
+the order it was submitted, so its frames are bit-identical to the ones the caller's twin would render
+(the camera noise is drawn per (seed, camera, frame number); the B-mode simulator's generator is
+sequential). Between the kinds it serves the most urgent first: each request carries the simulated
+time by which the caller needs it (``due_s``: capture time plus the stream's latency), and of the
+requests waiting at the head of each kind's queue the one due first renders next (ties: the one
+submitted first). A camera pair due 15 ms after its capture so does not wait behind a B-mode frame
+due later.
 
 Transport: requests and small notices travel over a pipe; the frames' arrays (pickle protocol 5
 out-of-band buffers) go through shared memory, a ring of ``SLOTS`` slots per kind that the worker
@@ -33,6 +37,7 @@ as a :class:`RenderWorkerError` naming what it was doing.
 from __future__ import annotations
 
 import collections
+import math
 import multiprocessing
 import pickle
 import time
@@ -99,7 +104,8 @@ class _Closed(Exception):
 
 
 class _Server:
-    """The worker's state: its twin, the requests read but not yet rendered, the shared-memory rings."""
+    """The worker's state: its twin, the requests read but not yet rendered (per kind: (due time s,
+    request id, snapshot), in submission order), the shared-memory rings."""
 
     def __init__(self, conn: Connection, twin: Twin) -> None:
         self.conn = conn
@@ -107,7 +113,9 @@ class _Server:
             "camera": lambda snap: twin.camera_frames(at=snap),
             "bmode": lambda snap: twin.bmode(at=snap),
         }
-        self.queue: collections.deque[tuple[str, int, Snapshot]] = collections.deque()
+        self.queues: dict[str, collections.deque[tuple[float, int, Snapshot]]] = {
+            kind: collections.deque() for kind in KINDS
+        }
         self.rings: dict[str, _Ring] = {}  # the ring in use per kind
         self.by_name: dict[str, _Ring] = {}  # every ring made (a bigger frame makes a new one)
 
@@ -122,14 +130,21 @@ class _Server:
         for name, slot in msg[-1]:  # the slots the caller has taken its frames out of
             self.by_name[name].free.append(slot)
         if msg[0] == "render":
-            self.queue.append(msg[1:4])
+            _, kind, request, snap, due_s, _ = msg
+            self.queues[kind].append((due_s, request, snap))
+
+    def next_request(self) -> tuple[str, int, Snapshot]:
+        """Take in every message already sent, then pop the request to render next: of the kinds'
+        oldest requests, the one due first (ties: the one submitted first). Waits for one if none."""
+        while self.conn.poll(0) or not any(self.queues.values()):
+            self.read()
+        kind = min((q[0][:2], k) for k, q in self.queues.items() if q)[1]
+        _, request, snap = self.queues[kind].popleft()
+        return kind, request, snap
 
     def serve(self) -> None:
         while True:
-            if not self.queue:
-                self.read()
-                continue
-            kind, request, snap = self.queue.popleft()
+            kind, request, snap = self.next_request()
             try:
                 w = time.perf_counter()
                 value = self.renderers[kind](snap)
@@ -283,13 +298,25 @@ class RenderWorker:
     def alive(self) -> bool:
         return self._process.is_alive()
 
-    def submit(self, kind: str, snap: Snapshot) -> int:
-        """Queue a render of ``kind`` ("camera": both cameras, "bmode") at ``snap``; returns its id."""
+    def submit(self, kind: str, snap: Snapshot, *, due_s: float | None = None) -> int:
+        """Queue a render of ``kind`` ("camera": both cameras, "bmode") at ``snap``; returns its id.
+
+        due_s: the simulated time (s, >= ``snap.t``) by which the caller will need the frame (capture
+        time plus the stream's latency); the worker renders the request due first among the kinds'
+        oldest (see the module docstring). None: ``snap.t`` (the capture order)."""
         if kind not in KINDS:
             raise RenderWorkerError(f"kind {kind!r} is not one of {list(KINDS)}")
+        due = snap.t if due_s is None else float(due_s)
+        if not (math.isfinite(due) and due >= snap.t):
+            raise RenderWorkerError(
+                f"due_s {due_s!r} for the {kind} request must be a finite time >= its capture time "
+                f"{snap.t:.6f} s"
+            )
         self._check_open()
         request = self._next
-        self._send(("render", kind, request, snap, self._freed), f"the {kind} request at t = {snap.t:.6f} s")
+        self._send(
+            ("render", kind, request, snap, due, self._freed), f"the {kind} request at t = {snap.t:.6f} s"
+        )
         self._freed = []
         self._next += 1
         self._requests[request] = (kind, snap.t)
