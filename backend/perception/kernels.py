@@ -11,6 +11,9 @@ strided view), so one compilation serves all calls and a wrongly typed argument 
 instead of compiling a second version. The first use on a fresh install compiles it (about 20 s on one
 core), then the machine code is cached next to this module and loads in about half a second.
 
+It releases the interpreter lock while it runs (it touches no Python object), so in the live backend
+the 1 kHz control thread keeps its period while a fit runs on the perception thread.
+
 The kernel returns a status code (``OK`` is 0) and one float64 vector ``out`` (OUT_SIZE,) holding the
 result at the ``OUT_*`` slots (one array, because returning each piece as an array of its own costs
 more than the arithmetic of a small fit). A refusal carries the numbers its message needs (OUT_COUNT,
@@ -492,7 +495,7 @@ _SIGNATURE = numba.types.Tuple((numba.int64, _F64))(
 )
 
 
-@numba.njit(_SIGNATURE, cache=True)
+@numba.njit(_SIGNATURE, cache=True, nogil=True)
 def fit_height_field(P, tip, view, groups, quadric, use_groups, opt):
     """The robust local "quadric" (or "plane") fit at the tip: the whole algorithm of
     :mod:`backend.perception.fitting` for the points read.

@@ -16,7 +16,8 @@ passes with one loop over the pixels each, doing the same float32 operations in 
 the images are bit-identical to the numpy formulation. They use numba's numpy error model (a float
 division by zero gives ±inf or NaN, as in numpy, and no per-division check stops the loop from
 vectorising) and state their conditions as selects rather than branches where that lets the loop
-vectorise.
+vectorise. They release the interpreter lock while they run (a frame takes about a millisecond), so
+the live twin's 1 kHz physics thread keeps its period while the render thread draws.
 
 Skin shapes (codes ``PLANE``, ``CYLINDER``, ``ELLIPSOID``) are described by ``geom`` (4,):
 ``[αx, αy, αz, radius]`` of ``f = αx·x² + αy·y² + αz·z² + z`` (the ellipsoid) or the radius (m) of the
@@ -448,6 +449,7 @@ _INF32 = np.float32(np.inf)
     numba.void(numba.int64, _F32_2D, _F32_1D, _F32_2D, _F32_1D, _F32_1D, _U8_1D, _F32_1D, _F32_1D),
     cache=True,
     error_model="numpy",
+    nogil=True,
 )
 def camera_rays(skin, W, c, D, t_housing, t, label, x, y):
     """Noise-free ray casting of N pixel rays ``D`` (3, N) in {p}; writes depth ``t`` (N,) m along the
@@ -519,6 +521,7 @@ def camera_rays(skin, W, c, D, t_housing, t, label, x, y):
     ),
     cache=True,
     error_model="numpy",
+    nogil=True,
 )
 def camera_colour(t, label, x, y, noise, texture, tex_map, palette, color):
     """The colour image ``color`` (N, 3) uint8 of N pixels from :func:`camera_rays`' ``t``, ``label``,
@@ -560,6 +563,7 @@ def camera_colour(t, label, x, y, noise, texture, tex_map, palette, color):
     numba.void(_F32_1D, _F32_1D, _F32, _F32, _F32, _F32_1D, _F32, _F32, numba.uint16[::1]),
     cache=True,
     error_model="numpy",
+    nogil=True,
 )
 def camera_depth(z, noise, noise_gain, max_z, min_z, field, field_threshold, units_per_m, depth):
     """The depth image of N pixels: ``depth`` (N,) uint16, ``units_per_m`` units per metre, rounded, from
