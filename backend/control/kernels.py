@@ -76,7 +76,10 @@ def _np_min(a: float, b: float) -> float:
 
 @numba.njit(numba.float64(numba.float64, numba.float64, numba.float64), cache=True, error_model="numpy")
 def adaptive_damping(sigma_min: float, threshold: float, damping_max: float) -> float:
-    """λ = damping_max √(1 - (σ_min / threshold)²) below the threshold, 0 at or above it."""
+    """Damping λ for the pseudo-inverse: 0 while σ_min ≥ threshold, rising to damping_max as σ_min → 0.
+
+    λ² = damping_max² (1 - (σ_min / threshold)²) below the threshold (continuous at the threshold).
+    """
     if sigma_min >= threshold:
         return 0.0
     r = sigma_min / threshold

@@ -32,18 +32,8 @@ from backend.control.kernels import (
     rate_limit_into,
     solve_into,
 )
+from backend.control.kernels import adaptive_damping as adaptive_damping  # the damping law, public here
 from backend.control.vectors import all_set, any_set
-
-
-def adaptive_damping(sigma_min: float, threshold: float, damping_max: float) -> float:
-    """Damping λ for the pseudo-inverse: 0 while σ_min ≥ threshold, rising to damping_max as σ_min → 0.
-
-    λ² = damping_max² (1 - (σ_min / threshold)²) below the threshold (continuous at the threshold).
-    """
-    if sigma_min >= threshold:
-        return 0.0
-    r = sigma_min / threshold
-    return damping_max * math.sqrt(1.0 - r * r)
 
 
 def damped_solve(

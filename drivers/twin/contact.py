@@ -16,7 +16,6 @@ gives fz > 0).
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
@@ -127,13 +126,7 @@ def truth_angles(R_b_p: np.ndarray, normal_b: np.ndarray) -> tuple[float, float]
     with the probe axis a = probe z: tilt = atan2(−a·y0, a·m) (about u, i.e. about probe x) and
     in-plane = atan2(a·u, hypot(a·y0, a·m)). A probe ``R0 · Rx(tilt) · Ry(in-plane)`` built on the
     normal-aligned R0 = [u, y0, m] gives back exactly these two angles (the backend's convention).
+    The arithmetic is :func:`drivers.twin.kernels.probe_angles`, which the twin's truth read-out uses.
     """
-    m = -np.asarray(normal_b, dtype=float)
-    m = m / np.linalg.norm(m)
-    x = R_b_p[:, 0]
-    u = x - (x @ m) * m
-    u = u / np.linalg.norm(u)
-    y0 = np.cross(m, u)
-    a = R_b_p[:, 2]
-    ay, az, ax = float(a @ y0), float(a @ m), float(a @ u)
-    return math.atan2(-ay, az), math.atan2(ax, math.hypot(ay, az))
+    n0, n1, n2 = np.asarray(normal_b, dtype=np.float64).tolist()
+    return kernels.probe_angles(np.asarray(R_b_p, dtype=np.float64), n0, n1, n2)

@@ -347,7 +347,7 @@ def quadric_foot(A, b, c, P, iterations, X, N, d):
     numba.types.UniTuple(numba.float64, 2)(numba.float64[:, :], numba.float64, numba.float64, numba.float64),
     cache=True,
 )
-def _probe_angles_at(R_b_p, n0, n1, n2):
+def probe_angles(R_b_p, n0, n1, n2):
     """(tilt, in-plane) rad of the probe at orientation ``R_b_p`` (3, 3) relative to the outward normal
     (n0, n1, n2): in the normal frame (u, y0, m) with m = −n/|n|, u = probe x projected off m and
     normalised, y0 = m × u, and a = probe z: tilt = atan2(−a·y0, a·m), in-plane = atan2(a·u,
@@ -381,7 +381,7 @@ def skin_truth(A, b, c, T_body_pt, T_pt_p, T_b_body, R_b_p, iterations, out):
     The tip ``T_body_pt · T_pt_p`` (both (4, 4); its column 3, as :func:`compose` gives it) in the body
     frame, its foot point on the skin quadric (A, b, c) of that frame (:func:`quadric_foot`,
     ``iterations``), the normal and the point taken to {b} by ``T_b_body`` (4, 4), and the probe angles
-    of ``R_b_p`` (3, 3) relative to that normal (:func:`_probe_angles_at`).
+    of ``R_b_p`` (3, 3) relative to that normal (:func:`probe_angles`).
     """
     tip = np.empty(3)
     for i in range(3):
@@ -392,7 +392,7 @@ def skin_truth(A, b, c, T_body_pt, T_pt_p, T_b_body, R_b_p, iterations, out):
         r0, r1, r2 = T_b_body[i, 0], T_b_body[i, 1], T_b_body[i, 2]
         out[i] = r0 * n0 + r1 * n1 + r2 * n2
         out[3 + i] = r0 * x0 + r1 * x1 + r2 * x2 + T_b_body[i, 3]
-    out[6], out[7] = _probe_angles_at(R_b_p, out[0], out[1], out[2])
+    out[6], out[7] = probe_angles(R_b_p, out[0], out[1], out[2])
 
 
 @numba.njit(

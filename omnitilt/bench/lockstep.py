@@ -75,12 +75,10 @@ def run_mode(
 
 
 def same_run(a: Recording, b: Recording) -> dict[str, bool]:
-    """Which parts of two recordings agree (exactly; the eq. 11 score column to float32 precision)."""
+    """Which parts of two recordings agree exactly (the surfaces without their compute times)."""
     return {
         "arrays": all(np.array_equal(a[k], b[k], equal_nan=True) for k in CHANNELS),
-        "scores": a.scores.shape == b.scores.shape
-        and np.array_equal(np.delete(a.scores, 4, 1), np.delete(b.scores, 4, 1), equal_nan=True)
-        and np.allclose(a.scores[:, 4], b.scores[:, 4], rtol=1e-6, atol=0.0),
+        "scores": np.array_equal(a.scores, b.scores, equal_nan=True),
         "surfaces": np.array_equal(a.surfaces[:, :4], b.surfaces[:, :4]),
         "events": [(e.kind, e.text) for e in a.events] == [(e.kind, e.text) for e in b.events],
     }
