@@ -14,12 +14,14 @@ section 4), strongest first:
   on the measured tip; when the state is late it goes on open loop with the last command for the
   distance still to go (at the retract speed), and it ends after ``retract_max_s`` in any case;
 - the probe presses (force above ``force_release_n``) while nothing regulates the force and nothing
-  stopped the arm (idle, or just after a reset) → lift it off with the same bounded retract; after a
-  latched stop the arm does not move until a reset, and the pressing force is shown as a reason of its
-  own; a reading that does not fall while the probe lifts is no contact: the arm stops and says so;
+  stopped the arm (idle, or just after a reset) → lift it off with the same bounded retract; a new
+  stop for a stream that did not recover or for a driver other than the robot gone lifts a pressing
+  probe off the same way before it halts (the arm's own state is still trusted); after a latched stop
+  the arm does not move until a reset, and the pressing force is shown as a reason of its own; a
+  reading that does not fall while the probe lifts is no contact: the arm stops and says so;
 - camera, robot or B-mode stream stale (each kind's threshold is a number of its nominal periods) →
   hold (orientation kept, force regulation only while the robot stream is fresh), then stop (latched)
-  after ``hold_then_stop_s``. A stale stream must stay well inside its threshold
+  after ``hold_then_stop_s``, lifting a pressing probe off first. A stale stream must stay well inside its threshold
   (``stale_recover_fraction`` of it) for ``stale_recover_s`` before the hold ends, so a stream at the
   edge of its threshold holds (and then stops) instead of flapping between hold and clear;
 - target tilt beyond the maximum → refuse (hold instead of following it);
@@ -46,6 +48,8 @@ ACTIONS = ("none", "hold", "stop", "retract")
 STREAM_KINDS = ("camera", "robot", "bmode")
 _WHAT = {"camera": "camera view", "robot": "robot arm state", "bmode": "ultrasound image"}
 ROBOT_MODE_OK = "ok"
+#: stops that lift a pressing probe off first: the arm's own state is still trusted (see _stop_or_lift)
+LIFT_AFTER = frozenset({"stale_timeout", "stale_camera", "stale_bmode", "liveliness_lost"})
 _TABLES = ("stream_kinds", "required_alive", "workspace_min_b_m", "workspace_max_b_m")
 
 
@@ -393,9 +397,7 @@ class SafetySupervisor:
         if self._retract is not None and not any(r.code == "estop" for r in reasons):
             return self._retracting(self._retract, t, q, T_b_p, force, inputs, reasons)
         if reasons or self._latched:
-            if force > self.cfg.force_release_n:
-                reasons.append(self._pressing_reason(force, inputs))
-            return self._stop(reasons)
+            return self._stop_or_lift(reasons, t, q, T_b_p, force, inputs, target)
         waiting = self._not_connected(inputs)
         if waiting is not None:
             self._dq_out = np.zeros(7)
@@ -411,7 +413,7 @@ class SafetySupervisor:
                     f"The {names} did not recover within {self.cfg.hold_then_stop_s:.1f} s: the arm is stopped.",
                 )
             )
-            return self._stop(reasons)
+            return self._stop_or_lift(reasons, t, q, T_b_p, force, inputs, target)
         refuse = self.check_target(target, inputs.tilt_target_rad)
         if refuse is not None:
             reasons.append(refuse)
@@ -498,6 +500,42 @@ class SafetySupervisor:
             return False
         robot_up = all(inputs.alive.get(n, False) for n in self._robot_streams)
         return robot_up and self._robot_fresh(inputs)
+
+    def _stop_or_lift(
+        self,
+        reasons: list[SafetyReason],
+        t: float,
+        q: np.ndarray,
+        T_b_p: np.ndarray,
+        force: float,
+        inputs: SafetyInputs,
+        target: ControlTarget,
+    ) -> SafetyDecision:
+        """A latched stop for ``reasons``. A new stop whose every cause leaves the arm's own state
+        trustworthy (module LIFT_AFTER: a stream that did not recover, a driver other than the robot
+        gone) while the probe presses in a contact task (target "track" or "hold") is first a lift-off:
+        the bounded retract along -a, ending in the stop. An e-stop, a non-finite value, the robot's own
+        reaction, a stop already latched or a stop outside a contact task (an approach still in the air
+        reads an untared force) never moves the arm; a probe that still presses is then shown as a reason
+        of its own."""
+        lift = (
+            not self._latched
+            and target.mode in ("track", "hold")
+            and bool(reasons)
+            and all(r.code in LIFT_AFTER for r in reasons)
+            and force > self.cfg.force_release_n
+            and all(inputs.alive.get(n, False) for n in self._robot_streams)
+            and self._robot_fresh(inputs)
+        )
+        if lift:
+            for r in reasons:
+                if r.action == "stop":
+                    self._latched[r.code] = r
+            self._retract = self._new_retract("pressing", t, q, T_b_p, force)
+            return self._retracting(self._retract, t, q, T_b_p, force, inputs, reasons)
+        if force > self.cfg.force_release_n:
+            reasons.append(self._pressing_reason(force, inputs))
+        return self._stop(reasons)
 
     def _pressing_reason(self, force: float, inputs: SafetyInputs) -> SafetyReason:
         held = "the e-stop holds the arm" if inputs.estop else "the arm is stopped"
@@ -646,6 +684,8 @@ class SafetySupervisor:
                 f"Contact force reached {r.peak_n:.1f} N, above the {cfg.force_limit_n:.0f} N limit: "
                 f"lifting the probe off the patient, then stopping{late}."
             )
+        elif self._latched:
+            text = f"The arm stops; the probe pressed {r.f0_n:.1f} N on the patient, so it is lifted off first{late}."
         else:
             text = (
                 f"The probe pressed {r.f0_n:.1f} N on the patient while no contact task regulates the force: "

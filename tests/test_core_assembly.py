@@ -178,10 +178,27 @@ def test_lost_driver_stops_and_faults(core, twin):
     core.control_step(t)
     core.on_liveliness("camera-right", False, t + 0.001)
     feed(core, twin, t + 0.002, cameras=False)
-    assert core.control_step(t + 0.002).dq.tolist() == [0.0] * 7
+    out = core.control_step(t + 0.002)
     assert core.workflow.state == "fault"
+    st = core.status(t + 0.002)
     texts = " ".join(e.text for e in core.drain_events())
     assert "driver camera-right lost" in texts and "Lost connection to camera-right" in texts
+    # the probe presses in a contact task and the arm's own state is fresh: lifted off, then stopped
+    assert [(r["code"], r["action"]) for r in st.safety] == [("liveliness_lost", "stop"), ("pressing", "retract")]
+    a = twin.robot_state().T_b_p[:3, 2]
+    J = core.model.jacobian(twin.robot_state().q)
+    assert float((J[:3] @ np.asarray(out.dq)) @ a) < 0.0, "the lift moves out of the body"
+    stopped = None
+    for k in range(1, 3500):  # the twin does not move here: the lift ends on its time bound
+        tk = t + 0.002 + 0.001 * k
+        feed(core, twin, tk, cameras=False)
+        if not np.any(core.control_step(tk).dq):
+            stopped = tk
+            break
+    assert stopped is not None and stopped - t <= core.cfg.safety.retract_max_s + 0.01
+    for k in range(1, 50):  # and nothing moves after the stop until a reset
+        feed(core, twin, stopped + 0.001 * k, cameras=False)
+        assert core.control_step(stopped + 0.001 * k).dq.tolist() == [0.0] * 7
 
 
 def test_commands_say_contact_only_for_a_force_beyond_an_untared_arms_rest_reading(core, twin):

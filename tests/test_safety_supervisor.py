@@ -179,8 +179,10 @@ def test_stale_camera_holds_orientation_then_stops(model: RobotModel) -> None:
     rig.run(200)
     ages = dict(FRESH)
     fault = len(rig.decisions)
+    qs = []
     for k in range(int(1.3 / DT)):
         ages["camera-left"] = 0.01 + k * DT
+        qs.append(rig.plant.q.copy())
         rig.step(ages=ages)
     actions = [d.action for d in rig.decisions[fault:]]
     first_hold = actions.index("hold")
@@ -188,12 +190,21 @@ def test_stale_camera_holds_orientation_then_stops(model: RobotModel) -> None:
     held = rig.decisions[fault + first_hold + 300]
     assert held.reasons[0].code == "stale_camera" and "camera view" in held.reasons[0].text
     # while holding, the tip's angular velocity command is zero (after a short deceleration)
-    J = model.jacobian(rig.plant.q)
-    assert np.linalg.norm(J[3:] @ rig.decisions[fault + first_hold + 300].dq) < 1e-5
+    J = model.jacobian(qs[first_hold + 300])
+    assert np.linalg.norm(J[3:] @ held.dq) < 1e-5
+    # the stop lifts the pressing probe off first (the arm's own state is fresh), then halts
+    first_lift = actions.index("retract")
+    assert (first_lift - first_hold) * DT == pytest.approx(cfg.hold_then_stop_s, abs=2 * DT)
+    lift = rig.decisions[fault + first_lift]
+    assert lift.latched and lift.reasons[0].code == "stale_timeout"
+    assert "lifted off first" in lift.reasons[-1].text and rig.tip_speed_along_axis(lift) < 0.0
+    rig.run(round(1.5 * CFG.retract_distance_m / CFG.retract_speed_mps / DT), ages=ages)
+    actions = [d.action for d in rig.decisions[fault:]]
     first_stop = actions.index("stop")
-    assert (first_stop - first_hold) * DT == pytest.approx(cfg.hold_then_stop_s, abs=2 * DT)
+    assert set(actions[first_lift:first_stop]) == {"retract"} and set(actions[first_stop:]) == {"stop"}
     assert rig.decisions[-1].latched and rig.decisions[-1].reasons[0].code == "stale_timeout"
     assert steps_to_zero(rig.decisions, fault + first_stop) == 0
+    assert rig.plant.true_force_n(rig.model.fk(rig.plant.q)) == 0.0, "the probe is off the skin"
 
 
 def test_stale_stream_that_recovers_resumes_without_a_jump(model: RobotModel) -> None:
@@ -259,9 +270,11 @@ def test_liveliness_lost_stops_in_the_same_step(model: RobotModel) -> None:
     after = rig.run(100, alive={**ALIVE, "camera-left": False})
     assert all(not np.any(d.dq) for d in after), "no motion after a stop until a reset"
     assert {"liveliness_lost", "pressing"} <= {r.code for r in after[-1].reasons}
-    # an optional driver that reports itself gone also stops; one never declared does not matter
+    # an optional driver that reports itself gone also stops (lifting the probe that presses off
+    # first, the arm's own state being fresh); one never declared does not matter
     rig.sup.reset()
-    assert rig.step(alive={**ALIVE, "spacemouse": False}).action == "stop"
+    d = rig.step(alive={**ALIVE, "spacemouse": False})
+    assert d.action == "retract" and d.latched and rig.tip_speed_along_axis(d) < 0.0
     rig.sup.reset()
     assert rig.step(alive={**ALIVE}).action == "none"
 
