@@ -372,6 +372,8 @@ class Bus:
             if r.ok is not None:
                 return decode(r.ok.payload.to_bytes(), CommandReply)
             err = r.err.payload.to_string() if r.err is not None else "unknown error"
+            if err == "Timeout":  # zenoh's own reply when the backend's queryable did not answer in time
+                raise TimeoutError(f"the backend on {expr} did not answer within {timeout_s:.1f} s")
             raise RuntimeError(f"{expr}: {err}")
         raise TimeoutError(
             f"no backend answered on {expr} within {timeout_s:.1f} s (is `omnitilt backend` running?)"

@@ -7,7 +7,9 @@ and shuts everything down within a few seconds. A child that exits is either res
 whole run (a child without one); either way the launcher names the child, how it ended and its last
 error line. Children run in their own process groups (the whole group is signalled, so a child's own
 children go too) and get SIGTERM from the kernel if the launcher itself dies (PR_SET_PDEATHSIG), so no
-process is left behind.
+process is left behind. With ``nice`` every child starts at that niceness (``omnitilt sim --nice``,
+default -10), so that another busy program on the workstation cannot starve the devices, the console or
+the backend's non-real-time work; where raising the priority is not permitted the launcher says so.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -56,14 +59,16 @@ class RestartPolicy:
 
 @dataclass
 class ChildSpec:
-    """One child process: its name, command line, the regex of the stdout line that means ready, and its
-    restart policy (None: its exit ends the whole run)."""
+    """One child process: its name, command line, the regex of the stdout line that means ready, its
+    restart policy (None: its exit ends the whole run) and the CPUs it is pinned to."""
 
     name: str
     argv: list[str]
     ready: str = r"^ready:"
     env: dict[str, str] = field(default_factory=dict)
     restart: RestartPolicy | None = None
+    cpus: tuple[int, ...] = ()  # pin every thread of the child to these CPUs (empty: any CPU)
+    nice: int | None = None  # the child's niceness (None: the launcher's)
 
 
 _ERROR_LINE = re.compile(r"error|exception|traceback|fatal|refus|fail", re.IGNORECASE)
@@ -90,11 +95,44 @@ class _Child:
         return "no error in its output"
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+def _child_setup(nice: int, cpus: tuple[int, ...]) -> Callable[[], None]:
+    """What runs in each child between fork and exec: die with the launcher, take the niceness ``nice``
+    and the CPU affinity ``cpus`` (every thread the child starts inherits both; what is not permitted
+    stays as it is)."""
+
+    def setup() -> None:
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        except OSError:
+            pass
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+            except OSError:
+                pass
+        if cpus:
+            try:
+                os.sched_setaffinity(0, cpus)
+            except OSError:
+                pass
+
+    return setup
+
+
+def real_time_cpus(names: tuple[str, ...], n_cpus: int | None = None) -> dict[str, tuple[int, ...]]:
+    """One CPU for each of the 1 kHz processes ``names`` (the robot driver, the backend), spread from the
+    last CPU down, so that no two of them share one; {} on a machine with fewer CPUs than them.
+
+    Why: a 1 kHz loop and the bus threads that feed it hand work to each other a thousand times a
+    second; when the scheduler spreads them over the CPUs, each hand-over is a cross-CPU wake-up (on a
+    virtual machine an inter-processor interrupt and a cold cache). Measured with the whole system up on
+    a 2-core machine (`omnitilt bench system`): pinned, the robot twin used 0.39 of a core instead of
+    0.72 and the backend 0.65 instead of 0.84, and the cameras and B-mode that starved at 6-8 Hz ran at
+    their 30 and 25 Hz."""
+    n = os.cpu_count() if n_cpus is None else n_cpus
+    if not n or n < len(names):
+        return {}
+    return {name: (n - 1 - k,) for k, name in enumerate(names)}
 
 
 class Launcher:
@@ -112,6 +150,7 @@ class Launcher:
         grace_s: float = 3.0,
         out: TextIO | None = None,
         echo: bool = True,
+        nice: int = 0,
     ) -> None:
         if not children:
             raise ValueError("the launcher needs at least one child")
@@ -123,6 +162,9 @@ class Launcher:
         self.grace_s = grace_s
         self.out = out or sys.stdout
         self.echo = echo
+        if not -20 <= nice <= 19:
+            raise ValueError(f"nice {nice} must be within -20..19")
+        self.nice = nice
         self._stop = threading.Event()
         self._signal = ""
         self._lock = threading.RLock()
@@ -158,6 +200,7 @@ class Launcher:
         child.ready_line = ""
         child.tail.clear()
         child.readers = []
+        nice = self.nice if child.spec.nice is None else child.spec.nice
         child.proc = subprocess.Popen(
             child.spec.argv,
             stdout=subprocess.PIPE,
@@ -167,8 +210,13 @@ class Launcher:
             bufsize=1,
             env=env,
             start_new_session=True,
-            preexec_fn=_die_with_parent,
+            preexec_fn=_child_setup(nice, child.spec.cpus),
         )
+        if nice and os.getpriority(os.PRIO_PROCESS, child.proc.pid) != nice:
+            self._say(
+                f"launcher: {child.spec.name} runs at niceness {os.getpriority(os.PRIO_PROCESS, child.proc.pid)}, "
+                f"not {nice}: raising a priority needs CAP_SYS_NICE (or an RLIMIT_NICE that allows it)"
+            )
         for stream, label in ((child.proc.stdout, "out"), (child.proc.stderr, "err")):
             t = threading.Thread(target=self._read, args=(child, stream, label), daemon=True)
             t.start()
@@ -322,6 +370,9 @@ IDENTITIES = {
     "console": "console",
 }
 TOKENS_FILE = "console-tokens"
+#: niceness of the processes ``omnitilt sim`` starts: a busy program elsewhere on the workstation (at the
+#: default 0) gets about a tenth of the CPU share of each of them when both want a core
+DEFAULT_NICE = -10
 
 
 def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
@@ -333,8 +384,14 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
     scene = ["--scenario", args.scenario]
     for kv in args.set:
         scene += ["--set", kv]
+    pinned = real_time_cpus(("twin-robot", "backend")) if args.pin_realtime else {}
     children = [
-        ChildSpec(name, [*py, "driver", kind, "--backend", "sim", *scene, *common], restart=policy)
+        ChildSpec(
+            name,
+            [*py, "driver", kind, "--backend", "sim", *scene, *common],
+            restart=policy,
+            cpus=pinned.get(name, ()),
+        )
         for name, kind in TWIN_DEVICES
     ]
     children.append(
@@ -353,6 +410,7 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
                 *(["--config", args.config] if args.config else []),
             ],
             restart=policy,
+            cpus=pinned.get("backend", ()),
         )
     )
     if not args.no_console:
@@ -370,7 +428,11 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
         ]
         for origin in args.allowed_origin:
             console += ["--allowed-origin", origin]
-        children.append(ChildSpec("console", console, ready=r"console: http", restart=policy))
+        # half as far above the workstation's default as the rest: the devices whose staleness stops the
+        # arm come first when the machine is short of CPU, and the operator's screen drops frames first
+        children.append(
+            ChildSpec("console", console, ready=r"console: http", restart=policy, nice=args.nice // 2)
+        )
     return children
 
 
@@ -529,6 +591,21 @@ def main(argv: list[str]) -> int:
         help="SCHED_FIFO priority of the backend's control loop (1-99; 0 = normal scheduling)",
     )
     parser.add_argument(
+        "--nice",
+        type=int,
+        default=DEFAULT_NICE,
+        help="niceness of every process the launcher starts (-20..19; 0 = leave it): above the "
+        "workstation's other programs, so that they cannot starve the devices, the backend's "
+        "non-real-time work or the console (the real-time loops are above all of them anyway)",
+    )
+    parser.add_argument(
+        "--pin-realtime",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="pin the robot driver and the backend, the two 1 kHz processes, each to a CPU of its own "
+        "(on a machine with at least two; the others run on any CPU)",
+    )
+    parser.add_argument(
         "--restart-max",
         type=int,
         default=RestartPolicy.max_restarts,
@@ -559,7 +636,7 @@ def main(argv: list[str]) -> int:
     try:
         secrets.hand_out(children)
         secrets.announce(sys.stdout)
-        launcher = Launcher(children)
+        launcher = Launcher(children, nice=args.nice)
         code = launcher.run()
     finally:
         try:

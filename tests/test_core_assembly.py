@@ -184,7 +184,10 @@ def test_lost_driver_stops_and_faults(core, twin):
     texts = " ".join(e.text for e in core.drain_events())
     assert "driver camera-right lost" in texts and "Lost connection to camera-right" in texts
     # the probe presses in a contact task and the arm's own state is fresh: lifted off, then stopped
-    assert [(r["code"], r["action"]) for r in st.safety] == [("liveliness_lost", "stop"), ("pressing", "retract")]
+    assert [(r["code"], r["action"]) for r in st.safety] == [
+        ("liveliness_lost", "stop"),
+        ("pressing", "retract"),
+    ]
     a = twin.robot_state().T_b_p[:3, 2]
     J = core.model.jacobian(twin.robot_state().q)
     assert float((J[:3] @ np.asarray(out.dq)) @ a) < 0.0, "the lift moves out of the body"

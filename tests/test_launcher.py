@@ -14,7 +14,7 @@ import time
 import psutil
 import pytest
 
-from omnitilt.launcher import ChildSpec, Launcher
+from omnitilt.launcher import ChildSpec, Launcher, real_time_cpus
 
 CHILD = textwrap.dedent(
     """
@@ -99,6 +99,42 @@ def test_crashing_child_is_named_with_its_last_error(tmp_path) -> None:
     assert "all children stopped" in out.getvalue()
 
 
+REPORT = textwrap.dedent(
+    """
+    import os, sys, threading
+    seen = []
+    t = threading.Thread(target=lambda: seen.append((sorted(os.sched_getaffinity(0)), os.getpriority(os.PRIO_PROCESS, 0))))
+    t.start(); t.join()
+    print(f"ready: {sorted(os.sched_getaffinity(0))} {os.getpriority(os.PRIO_PROCESS, 0)} thread {seen[0]}", flush=True)
+    """
+)
+
+
+def test_children_start_with_the_niceness_and_the_cpus_asked_for_in_every_thread() -> None:
+    cpu = max(os.sched_getaffinity(0))
+    out = io.StringIO()
+    launcher = Launcher(
+        [ChildSpec("pinned", [sys.executable, "-c", REPORT], cpus=(cpu,))], out=out, grace_s=1.0, nice=5
+    )
+    launcher.run()  # the child exits after its ready line, which ends the run
+    text = out.getvalue()
+    assert f"ready: [{cpu}] 5 thread ([{cpu}], 5)" in text, text
+    with pytest.raises(ValueError, match="nice"):
+        Launcher([ChildSpec("x", ["true"])], nice=-30)
+
+
+def test_the_real_time_processes_get_a_cpu_each_where_there_are_enough() -> None:
+    assert real_time_cpus(("robot", "backend"), 2) == {"robot": (1,), "backend": (0,)}
+    assert real_time_cpus(("robot", "backend"), 8) == {"robot": (7,), "backend": (6,)}
+    assert real_time_cpus(("robot", "backend"), 1) == {}
+    children = {c.name: c for c in _sim_children("tcp/127.0.0.1:7447")}
+    if (os.cpu_count() or 1) >= 2:
+        assert children["twin-robot"].cpus and children["backend"].cpus
+        assert children["twin-robot"].cpus != children["backend"].cpus
+    assert children["console"].cpus == () and children["twin-cameras"].cpus == ()
+    assert children["console"].nice == -5 and children["backend"].nice is None  # the launcher's -10
+
+
 def test_clean_stop_reaches_every_child_including_stubborn_ones(tmp_path) -> None:
     pidfile = str(tmp_path / "pids")
     out = io.StringIO()
@@ -122,7 +158,7 @@ def test_ctrl_c_on_a_real_launcher_process_stops_everything(tmp_path) -> None:
     script = textwrap.dedent(
         f"""
         import sys
-        from omnitilt.launcher import ChildSpec, Launcher
+        from omnitilt.launcher import ChildSpec, Launcher, real_time_cpus
         child = {CHILD!r}
         specs = [ChildSpec(n, [sys.executable, "-c", child, n, m, {pidfile!r}]) for n, m in
                  (("twin", "run"), ("backend", "grandchild"))]
@@ -144,7 +180,7 @@ def test_killed_launcher_leaves_no_orphans(tmp_path) -> None:
     script = textwrap.dedent(
         f"""
         import sys
-        from omnitilt.launcher import ChildSpec, Launcher
+        from omnitilt.launcher import ChildSpec, Launcher, real_time_cpus
         child = {CHILD!r}
         sys.exit(Launcher([ChildSpec("twin", [sys.executable, "-c", child, "twin", "run", {pidfile!r}])]).run())
         """
@@ -199,6 +235,8 @@ def _sim_children(hub: str) -> list[ChildSpec]:
         host="127.0.0.1",
         port=8080,
         allowed_origin=["https://proxy.example"],
+        pin_realtime=True,
+        nice=-10,
     )
     return sim_children(args)
 

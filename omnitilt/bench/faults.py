@@ -60,7 +60,9 @@ class Monitor:
     lock: threading.Lock = field(default_factory=threading.Lock)
     _mode: str = "ok"
 
-    def attach(self, bus: Any) -> None:
+    def attach(self, bus: Any, *, commands: bool = True) -> None:
+        """Subscribe on ``bus``; without ``commands`` the 1 kHz robot commands are not followed (a
+        process that cannot keep up with them on a loaded machine would see everything else late)."""
         from bus import keys
 
         def on_command(msg: Any) -> None:
@@ -87,7 +89,8 @@ class Monitor:
             with self.lock:
                 self.events.append((time.monotonic(), ev.kind, ev.text))
 
-        bus.subscribe(keys.ROBOT_COMMAND, on_command)
+        if commands:
+            bus.subscribe(keys.ROBOT_COMMAND, on_command)
         bus.subscribe(keys.TRUTH, on_truth)
         bus.subscribe(keys.EVENT, on_event)
         self._state_sub = bus.session.declare_subscriber(bus.key(keys.ROBOT_STATE_LOW), on_state)
@@ -222,17 +225,22 @@ def recover(system: Any) -> list[str]:
     said = []
     if not _wait(lambda: _all_up(system), 40.0):
         said.append("not every driver back within 40 s")
+    from omnitilt.bench.system import state_of
+
     for _ in range(3):
-        st = system.status(timeout_s=3.0).get("state")
-        if st in ("fault", "estop"):
-            r = system.command("reset")
-            said.append(f"reset: {'accepted' if r.accepted else r.reason}")
-        elif st == "idle":
-            break
-        else:
-            system.command("abort")
+        st = state_of(system)
+        try:
+            if st in ("fault", "estop"):
+                r = system.command("reset")
+                said.append(f"reset: {'accepted' if r.accepted else r.reason}")
+            elif st == "idle":
+                break
+            else:
+                system.command("abort")
+        except TimeoutError:
+            said.append(f"no answer in time while {st or 'unknown'}")
         time.sleep(1.0)
-    _wait(lambda: system.status().get("state") == "idle", 10.0)
+    _wait(lambda: state_of(system) == "idle", 10.0)
     return said
 
 

@@ -53,27 +53,47 @@ def cpu_steal() -> tuple[float, float]:
     return sum(ticks[:8]) / hz, steal / hz
 
 
+def state_of(system: Any, timeout_s: float = 5.0) -> str:
+    """The backend's workflow state, or "" when no answer came in time (a loaded machine can keep the
+    asking process itself off the cores for seconds)."""
+    try:
+        return str(system.status(timeout_s=timeout_s).get("state") or "")
+    except TimeoutError:
+        return ""
+
+
+def _command(system: Any, name: str, tries: int = 3, **args: Any) -> Any:
+    """A command, asked again when no answer came in time (the last try's TimeoutError propagates)."""
+    for k in range(tries):
+        try:
+            return system.command(name, **args)
+        except TimeoutError:
+            if k == tries - 1:
+                raise
+    raise AssertionError("unreachable")
+
+
 def bring_to_tracking(system: Any, tilt_deg: float, timeout_s: float = 60.0) -> list[str]:
     """Enable, approach, wait for contact, lock the tilt: the probe tracks it. Returns what was said."""
     said = []
     deadline = time.monotonic() + timeout_s
     for name in ("enable", "approach"):
-        r = system.command(name)
+        r = _command(system, name)
         while not r.accepted and "not connected" in r.reason and time.monotonic() < deadline:
             time.sleep(0.5)  # a driver's liveliness can reach the backend after the launcher's ready line
-            r = system.command(name)
+            r = _command(system, name)
         said.append(f"{name}: {'accepted' if r.accepted else 'refused: ' + r.reason}")
         if not r.accepted:
             return said
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and system.status().get("state") != "contact":
+    while time.monotonic() < deadline and state_of(system) != "contact":
         time.sleep(0.2)
-    r = system.command("lock_at", tilt_deg=tilt_deg)
+    r = _command(system, "lock_at", tilt_deg=tilt_deg)
     said.append(f"lock_at {tilt_deg:g}°: {'accepted' if r.accepted else 'refused: ' + r.reason}")
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and system.status().get("state") != "track":
+    while time.monotonic() < deadline and state_of(system) != "track":
         time.sleep(0.2)
-    said.append(f"state {system.status().get('state')}")
+    said.append(f"state {state_of(system)}")
     return said
 
 
