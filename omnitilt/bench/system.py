@@ -82,14 +82,19 @@ def bring_to_tracking(system: Any, tilt_deg: float, timeout_s: float = 60.0) -> 
         while not r.accepted and "not connected" in r.reason and time.monotonic() < deadline:
             time.sleep(0.5)  # a driver's liveliness can reach the backend after the launcher's ready line
             r = _command(system, name)
+        ok = r.accepted or (name == "enable" and "already enabled" in r.reason)
         said.append(f"{name}: {'accepted' if r.accepted else 'refused: ' + r.reason}")
-        if not r.accepted:
+        if not ok:
             return said
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and state_of(system) != "contact":
         time.sleep(0.2)
-    r = _command(system, "lock_at", tilt_deg=tilt_deg)
-    said.append(f"lock_at {tilt_deg:g}°: {'accepted' if r.accepted else 'refused: ' + r.reason}")
+    for _ in range(3):  # a normal older than its limit (the cameras late on a loaded machine) refuses a lock
+        r = _command(system, "lock_at", tilt_deg=tilt_deg)
+        said.append(f"lock_at {tilt_deg:g}°: {'accepted' if r.accepted else 'refused: ' + r.reason}")
+        if r.accepted or "no fresh surface normal" not in r.reason:
+            break
+        time.sleep(1.0)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and state_of(system) != "track":
         time.sleep(0.2)
