@@ -308,6 +308,17 @@ class BackendCore:
                     f"driver {name} {'is back' if alive else 'lost'}",
                     {"name": name, "alive": bool(alive)},
                 )
+                if name == "robot" and alive and self._tare.any():
+                    # a restarted robot driver brings its own force offsets: the old tare would read a
+                    # probe in the air as pressing (and lift it off, on and on); the next approach tares
+                    self._tare = np.zeros(6)
+                    self._wrenches.clear()
+                    self._event(
+                        now_s,
+                        "tare",
+                        "force tare cleared: the robot driver restarted",
+                        {"tare_wrench_p": [0.0] * 6},
+                    )
 
     def command(self, cmd: Command, now_s: float) -> CommandReply:
         """Apply one command; the reply says accepted, or refused and why (a refusal changes nothing)."""

@@ -223,3 +223,19 @@ def test_commands_say_contact_only_for_a_force_beyond_an_untared_arms_rest_readi
     assert cmd(core, "enable", 2.0).accepted and cmd(core, "approach", 2.0).accepted
     feed(core, twin, 2.001, cameras=False)
     assert core.control_step(2.001).contact, "pressing in contact: the commands say so"
+
+
+def test_a_restarted_robot_driver_clears_the_force_tare(core):
+    twin = Twin(load_scenario("flat", ["seed=1"]))
+    twin.place_probe(standoff_m=0.02)  # in the air, where an approach tares
+    t = 1.0
+    for k in range(60):  # enough robot states for a tare
+        core.on_robot_state(dataclasses.replace(twin.robot_state(), stamp_s=t + 0.001 * k), t + 0.001 * k)
+    t += 0.06
+    core._tare_now(t)  # what an approach from the air does
+    assert core.tare_wrench_p.any()
+    core.on_liveliness("robot", False, t + 0.01)
+    assert core.tare_wrench_p.any(), "a lost driver alone keeps the tare"
+    core.on_liveliness("robot", True, t + 0.02)
+    assert not core.tare_wrench_p.any()
+    assert "force tare cleared: the robot driver restarted" in " ".join(e.text for e in core.drain_events())
