@@ -78,14 +78,20 @@ def test_estop_zeroes_the_command_within_two_periods(tmp_path):
     assert ls.core.workflow.state == "estop" and ls.recording()["dq_norm"][-1] == 0.0
 
 
-def test_lost_driver_stops_within_100_ms(tmp_path):
+def test_lost_driver_lifts_the_probe_off_and_stops(tmp_path):
+    """A lost scanner in contact: the fault within 100 ms, the probe lifted off the skin (the arm's own
+    state is fresh), then zero velocity, and nothing moves after it."""
     ls = rig(tmp_path)
     scripted(ls)
     t_fault = ls.t
+    assert ls.twin.truth().force_n > 2.0, "in contact when the driver is lost"
     ls.core.on_liveliness("ultrasound", False, t_fault)
-    ls.run_until(lambda: not np.abs(ls.last_command.dq).any(), 0.1)
+    ls.run_until(lambda: ls.core.workflow.state == "fault", 0.1)
     assert ls.t - t_fault <= 0.1
-    assert ls.core.workflow.state == "fault"
+    ls.run_until(lambda: not np.abs(ls.last_command.dq).any(), ls.core.cfg.safety.retract_max_s + 0.1)
+    assert ls.twin.truth().force_n < 1.0, "the probe is off the skin when the arm stops"
+    ls.run(0.2)
+    assert not np.abs(ls.last_command.dq).any(), "nothing moves after the stop until a reset"
 
 
 def test_wait_that_times_out_says_why(tmp_path):
