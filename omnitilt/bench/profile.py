@@ -102,7 +102,11 @@ def main(argv: list[str]) -> int:
         }
         t0 = time.monotonic()
         for s in spies.values():
-            s.wait(timeout=args.seconds + 60)
+            try:
+                s.wait(timeout=max(1.0, args.seconds + 60 - (time.monotonic() - t0)))
+            except subprocess.TimeoutExpired:  # a starved py-spy never finishes: keep what the others have
+                s.kill()
+                s.wait()
         span = time.monotonic() - t0
         cpu1 = {n: thread_cpu(pid) for n, pid in pids.items()}
         for b in browsers:
