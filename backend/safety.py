@@ -21,9 +21,10 @@ section 4), strongest first:
   reading that does not fall while the probe lifts is no contact: the arm stops and says so;
 - camera, robot or B-mode stream stale (each kind's threshold is a number of its nominal periods) →
   hold (orientation kept, force regulation only while the robot stream is fresh), then stop (latched)
-  after ``hold_then_stop_s``, lifting a pressing probe off first. A stale stream must stay well inside its threshold
-  (``stale_recover_fraction`` of it) for ``stale_recover_s`` before the hold ends, so a stream at the
-  edge of its threshold holds (and then stops) instead of flapping between hold and clear;
+  after ``hold_then_stop_s``, lifting a pressing probe off first. A stale stream must stay well
+  inside its threshold (``stale_recover_fraction`` of it) for ``stale_recover_s`` before the hold
+  ends, so a stream at the edge of its threshold holds (and then stops) instead of flapping between
+  hold and clear;
 - target tilt beyond the maximum → refuse (hold instead of following it);
 - joint or workspace limit approached → slow down (whole dq scaled, direction kept), then stop (latched)
   where the next step would reach the margin.
@@ -498,8 +499,11 @@ class SafetySupervisor:
             return False
         if reasons or self._latched:
             return False
-        robot_up = all(inputs.alive.get(n, False) for n in self._robot_streams)
-        return robot_up and self._robot_fresh(inputs)
+        return self._robot_trusted(inputs)
+
+    def _robot_trusted(self, inputs: SafetyInputs) -> bool:
+        """The robot driver is up and its state fresh: a retract can be closed on the measured tip."""
+        return all(inputs.alive.get(n, False) for n in self._robot_streams) and self._robot_fresh(inputs)
 
     def _stop_or_lift(
         self,
@@ -524,8 +528,7 @@ class SafetySupervisor:
             and bool(reasons)
             and all(r.code in LIFT_AFTER for r in reasons)
             and force > self.cfg.force_release_n
-            and all(inputs.alive.get(n, False) for n in self._robot_streams)
-            and self._robot_fresh(inputs)
+            and self._robot_trusted(inputs)
         )
         if lift:
             for r in reasons:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import math
 
-from omnitilt.bench.contacts import longest_above, pressing_after, summarise, verdict
+from omnitilt.bench.contacts import pressing_after, summarise, verdict
+from omnitilt.bench.faults import longest_above
 
 
 def _series(forces: list[float], dt: float = 0.01) -> list[tuple[float, float]]:

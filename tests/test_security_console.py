@@ -30,7 +30,7 @@ from app.webserver import (
     websocket_origins,
 )
 from omnitilt.bench.console import WireClient
-from tests.conftest import free_port
+from tests.conftest import free_port, poll_until
 
 OP, SUP = "operator-token-1234", "supervisor-token-5678"
 
@@ -121,15 +121,6 @@ def test_wrong_tokens_from_many_clients_close_sign_in_for_all_until_the_time_is_
     assert access.sign_in(99, OP).allowed
 
 
-def _wait(pred, timeout_s: float = 20.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
-
-
 def test_an_event_for_a_widget_of_another_client_is_refused_and_reported(server) -> None:
     from viser import _messages as vm
 
@@ -159,14 +150,14 @@ def test_an_event_for_a_widget_of_another_client_is_refused_and_reported(server)
     url = f"http://127.0.0.1:{server.get_port()}/"
     operator, observer = WireClient(url), WireClient(url)
     try:
-        assert _wait(lambda: len(buttons) == 2)
+        assert poll_until(lambda: len(buttons) == 2, 20.0)
         (a, b) = sorted(buttons)
         observer_id = b  # connected second
         observer.send(vm.GuiUpdateMessage(uuid=buttons[a], updates={"value": True}))
         observer.send(vm.GuiButtonHoldMessage(uuid=buttons[a], frequency=10.0))
         operator.send(vm.GuiUpdateMessage(uuid=removed[a], updates={"value": True}))  # stale, not forged
         operator.send(vm.GuiUpdateMessage(uuid=buttons[a], updates={"value": True}))
-        assert _wait(lambda: len(forged) == 2 and clicked == [a])
+        assert poll_until(lambda: len(forged) == 2 and clicked == [a], 20.0)
         time.sleep(0.2)
         assert forged == [
             (observer_id, "widget update", buttons[a]),

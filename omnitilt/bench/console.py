@@ -281,6 +281,16 @@ class SimSystem:
 # the benchmark
 
 
+def open_browsers(pw: Any, url: str, n: int) -> list[Any]:
+    """``n`` headless Chromium browsers (playwright ``pw``), each with one 1280×800 page on ``url``."""
+    browsers = []
+    for _ in range(n):
+        b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+        b.new_page(viewport={"width": 1280, "height": 800}).goto(url)
+        browsers.append(b)
+    return browsers
+
+
 def _rate(times: list[float], t0: float, t1: float) -> float:
     inside = [t for t in times if t0 <= t <= t1]
     return len(inside) / (t1 - t0) if t1 > t0 else 0.0

@@ -37,22 +37,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from omnitilt.bench.faults import HARD_LIMIT_N, OFF_N, TWICE_SETPOINT_MAX_S, Monitor, recover
+from omnitilt.bench.faults import HARD_LIMIT_N, OFF_N, TWICE_SETPOINT_MAX_S, Monitor, longest_above, recover
 from omnitilt.launcher import DEFAULT_NICE
 
 HOG_CODE = "while True: pass\n"
-
-
-def longest_above(truth: list[tuple[float, float]], level_n: float) -> float:
-    """The longest stretch (s) of ``truth`` ((t s, force N) in time order) with the force above ``level_n``."""
-    longest, start = 0.0, None
-    for t, f in truth:
-        if f > level_n:
-            start = t if start is None else start
-            longest = max(longest, t - start)
-        else:
-            start = None
-    return longest
 
 
 def pressing_after(truth: list[tuple[float, float]], t_stop: float | None) -> float:
@@ -195,7 +183,7 @@ def main(argv: list[str]) -> int:
         return 2
     from playwright.sync_api import sync_playwright
 
-    from omnitilt.bench.console import CHROMIUM, CHROMIUM_ARGS
+    from omnitilt.bench.console import open_browsers
     from omnitilt.livesystem import LiveSystem
 
     load = f"whole system, {args.browsers} browser(s), {args.hogs} CPU hog(s), {args.scenario}"
@@ -206,12 +194,9 @@ def main(argv: list[str]) -> int:
         monitor = Monitor()
         monitor.attach(system.bus, commands=False)
         setpoint = float(system.status().get("force_setpoint_n") or 7.0)
-        browsers = []
+        browsers: list[Any] = []
         try:
-            for _ in range(args.browsers):
-                b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-                b.new_page(viewport={"width": 1280, "height": 800}).goto(system.url)
-                browsers.append(b)
+            browsers = open_browsers(pw, system.url, args.browsers)
             hogs = [subprocess.Popen([sys.executable, "-c", HOG_CODE]) for _ in range(args.hogs)]
             # the bench stands in for the operator's console: it takes the niceness the launcher gives
             # the console (browsers and hogs, started before, stay at the workstation's default)

@@ -282,19 +282,24 @@ def run_fault(system: Any, monitor: Monitor, fault: Fault, tilt_deg: float) -> d
     return res
 
 
+def longest_above(truth: list[tuple[float, float]], level_n: float) -> float:
+    """The longest stretch (s) of ``truth`` ((t s, force N) in time order) with the force above ``level_n``."""
+    longest, start = 0.0, None
+    for t, f in truth:
+        if f > level_n:
+            start = t if start is None else start
+            longest = max(longest, t - start)
+        else:
+            start = None
+    return longest
+
+
 def force_limits(monitor: Monitor) -> dict[str, float]:
     """The peak true force of the whole run and the longest stretch above twice the setpoint (s)."""
     with monitor.lock:
         truth = list(monitor.truth)
     peak = max((f for _, f in truth), default=math.nan)
-    longest, start = 0.0, None
-    for t, f in truth:
-        if f > 2.0 * SETPOINT_N:
-            start = t if start is None else start
-            longest = max(longest, t - start)
-        else:
-            start = None
-    return {"peak_n": peak, "above_twice_setpoint_s": longest}
+    return {"peak_n": peak, "above_twice_setpoint_s": longest_above(truth, 2.0 * SETPOINT_N)}
 
 
 def _fmt(v: float, unit: str = "") -> str:

@@ -76,18 +76,14 @@ def main(argv: list[str]) -> int:
         return 2
     from playwright.sync_api import sync_playwright
 
-    from omnitilt.bench.console import CHROMIUM, CHROMIUM_ARGS
+    from omnitilt.bench.console import open_browsers
     from omnitilt.livesystem import LiveSystem
 
     out_dir = args.out or Path(tempfile.mkdtemp(prefix="omnitilt-profile-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     with LiveSystem(["--scenario", args.scenario]) as system, sync_playwright() as pw:
         said = bring_to_tracking(system, 20.0)
-        browsers = []
-        for _ in range(args.browsers):
-            b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-            b.new_page(viewport={"width": 1280, "height": 800}).goto(system.url)
-            browsers.append(b)
+        browsers = open_browsers(pw, system.url, args.browsers)
         time.sleep(3.0 if not browsers else 8.0)
         pids = {n: pid for n, pid in system.children().items() if n in OMNITILT_CHILDREN}
         cpu0 = {n: thread_cpu(pid) for n, pid in pids.items()}

@@ -64,13 +64,12 @@ def state_of(system: Any, timeout_s: float = 5.0) -> str:
 
 def _command(system: Any, name: str, tries: int = 3, **args: Any) -> Any:
     """A command, asked again when no answer came in time (the last try's TimeoutError propagates)."""
-    for k in range(tries):
+    for _ in range(tries - 1):
         try:
             return system.command(name, **args)
         except TimeoutError:
-            if k == tries - 1:
-                raise
-    raise AssertionError("unreachable")
+            pass
+    return system.command(name, **args)
 
 
 def bring_to_tracking(system: Any, tilt_deg: float, timeout_s: float = 60.0) -> list[str]:
@@ -159,7 +158,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     import psutil
     from playwright.sync_api import sync_playwright
 
-    from omnitilt.bench.console import CHROMIUM, CHROMIUM_ARGS, WireClient, _rate
+    from omnitilt.bench.console import WireClient, _rate, open_browsers
     from omnitilt.livesystem import LiveSystem
 
     result: dict[str, Any] = {"scenario": args.scenario, "seconds": args.seconds, "browsers": args.browsers}
@@ -168,13 +167,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         events = EventLog(system.bus)
         result["workflow"] = bring_to_tracking(system, args.tilt_deg)
         with sync_playwright() as pw:
-            pages, browsers = [], []
-            for _ in range(args.browsers):
-                b = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-                page = b.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(system.url)
-                pages.append(page)
-                browsers.append(b)
+            browsers = open_browsers(pw, system.url, args.browsers)
             own = psutil.Process()
             chromium = [[c for c in own.children(recursive=True) if "chrom" in c.name().lower()]]
             wire = WireClient(system.url)
