@@ -34,6 +34,7 @@ from backend.config import BackendConfig
 from backend.control import Controller, ControlOutput, ControlTarget, RobotModel, tilt_angles
 from backend.control.errors import ControlError
 from backend.perception import NormalFilter, Perception, PerceptionResult, StampLagEstimator
+from backend.perception.fitting import height_above
 from backend.safety import SafetyDecision, SafetyInputs, SafetySupervisor
 from backend.scoring import fan_roi_mask, score_intensity, score_s4c
 from backend.workflow import CONTACT_STATES, Observation, PresetStore, Refused, Workflow
@@ -68,6 +69,8 @@ DEGRADED_FRACTION = 0.8  # a stream below this fraction of its nominal rate is r
 RECOVERED_FRACTION = 0.9  # ... until it is back above this fraction (no flapping at the edge)
 TARE_STATES = 50  # robot states averaged for the force tare (50 ms at 1 kHz)
 UNTARED_FORCE_BIAS_N = 3.0  # an untared FR3 force reading may be off by this much at rest (N)
+TARE_CLEARANCE_M = 0.005  # the cameras see the tip at least this far above the skin: it is in the air
+TARE_SURFACE_MAX_AGE_S = 0.5  # ... judged on a fitted surface no older than this
 TILT_MAX_GAP_S = 0.1  # a B-mode frame further than this from every control step has no known tilt
 TURN_RATE_HALF_S = 0.01  # the probe's angular velocity at an exposure: poses this far before and after
 
@@ -324,9 +327,12 @@ class BackendCore:
         """Apply one command; the reply says accepted, or refused and why (a refusal changes nothing)."""
         with self._lock:
             obs = self._observe(now_s)
+            tared = False
             try:
                 if cmd.name == "enable":
                     self._check_drivers_up()
+                elif cmd.name == "approach" and self.workflow.state == "idle":
+                    obs, tared = self._tare_in_air(now_s, obs)
                 data = self.workflow.command(cmd.name, dict(cmd.args), obs)
             except Refused as exc:
                 self._flush_workflow_events()
@@ -336,7 +342,7 @@ class BackendCore:
             elif cmd.name == "reset":
                 self._estop = False
                 self.supervisor.reset()
-            elif cmd.name == "approach" and self.workflow.state == "approach":
+            elif cmd.name == "approach" and self.workflow.state == "approach" and not tared:
                 self._tare_now(now_s)
             self._flush_workflow_events()
             return CommandReply(name=cmd.name, accepted=True, state=self.workflow.state, data=json_safe(data))
@@ -348,13 +354,52 @@ class BackendCore:
         if down:
             raise Refused(f"cannot enable: {', '.join(down)} not connected; start its driver first")
 
+    def _tare_in_air(self, now_s: float, obs: Observation) -> tuple[Observation, bool]:
+        """Tare before the workflow judges contact when the cameras see the probe in the air.
+
+        An untared FR3 reading is off by up to UNTARED_FORCE_BIAS_N, enough to cross the contact
+        threshold with the probe in free space (the approach would then skip to ``contact`` and the
+        force be regulated on the offset). When a fitted surface no older than TARE_SURFACE_MAX_AGE_S
+        puts the tip at least TARE_CLEARANCE_M above the skin, the reading is an offset: tare it now
+        and return the observation with the tared force, and True. A reading above the contact
+        threshold by more than that bias with the tip in the air is something pressing on the probe
+        (a hand, a cable) or a broken estimate: refused (:class:`Refused`, naming both figures).
+        Without such a surface, or with the tip near the skin (a light touch must not be absorbed),
+        nothing is tared here (False): the approach tares once it has started (see :meth:`command`).
+        """
+        clearance = self._tip_clearance_m(obs)
+        if clearance is None or clearance < TARE_CLEARANCE_M or not self._wrenches:
+            return obs, False
+        raw_n = float(np.mean([w[2] for w in self._wrenches]))
+        limit_n = self.workflow.contact_force_n + UNTARED_FORCE_BIAS_N
+        if abs(raw_n) > limit_n:
+            raise Refused(
+                f"the force estimate reads {raw_n:.1f} N (more than {limit_n:.1f} N) while the cameras see "
+                f"the probe tip {clearance * 1000:.0f} mm above the skin: something touches the probe or "
+                "the estimate is off; clear it before an approach"
+            )
+        self._tare_now(now_s)
+        return self._observe(now_s), True
+
+    def _tip_clearance_m(self, obs: Observation) -> float | None:
+        """Height (m) of the probe tip above the newest fitted surface along its local normal, or None
+        without a valid fit of at most TARE_SURFACE_MAX_AGE_S or a robot state."""
+        s = self._surface
+        if s is None or not obs.has_robot or obs.surface_age_s > TARE_SURFACE_MAX_AGE_S:
+            return None
+        est = s.estimate
+        return float(height_above(est.T_b_l, est.coeffs, obs.tip_b)[0])
+
     def _tare_now(self, now_s: float) -> None:
         """Take the mean wrench of the newest TARE_STATES robot states as the force estimate's offset
         (in free space, just before an approach): the offset of a joint-torque estimate changes with
         the pose, so it is taken where the contact will be made."""
         if not self._wrenches:
             return
+        old = self._tare
         self._tare = np.mean(np.stack(self._wrenches), axis=0)
+        if self._robot is not None:  # the newest state as if it had come in with this tare
+            self._robot = dataclasses.replace(self._robot, wrench_p=self._robot.wrench_p + old - self._tare)
         f = self._tare[:3]
         self._event(
             now_s,

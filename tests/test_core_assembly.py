@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -239,3 +240,59 @@ def test_a_restarted_robot_driver_clears_the_force_tare(core):
     core.on_liveliness("robot", True, t + 0.02)
     assert not core.tare_wrench_p.any()
     assert "force tare cleared: the robot driver restarted" in " ".join(e.text for e in core.drain_events())
+
+
+def _in_the_air(core: BackendCore, standoff_m: float, wrench_z_n: float | None = None) -> float:
+    """Feed the core 60 robot states and a camera pair of the flat scene's probe ``standoff_m`` above
+    the skin (its own force reading, or ``wrench_z_n`` along the probe axis), fit the surface and
+    enable; returns the time reached."""
+    twin = Twin(load_scenario("flat", ["seed=1"]))
+    twin.place_probe(standoff_m=standoff_m)
+    t = 1.0
+    for k in range(60):
+        state = dataclasses.replace(twin.robot_state(), stamp_s=t + 0.001 * k)
+        if wrench_z_n is not None:
+            state = dataclasses.replace(state, wrench_p=np.array([0.0, 0.0, wrench_z_n, 0, 0, 0]))
+        core.on_robot_state(state, t + 0.001 * k)
+    t += 0.06
+    for f in twin.camera_frames():
+        core.on_rgbd(dataclasses.replace(f, stamp_s=t - 0.001), t)
+    est = core.perceive(t)
+    assert est is not None and est.valid, est.reason if est else None
+    assert cmd(core, "enable", t).accepted
+    return t
+
+
+def test_an_approach_from_the_air_tares_before_it_judges_contact(core):
+    """The untared reading of this arm in the air is above the 1 N contact threshold: with the cameras
+    seeing the tip 20 mm above the skin the approach tares first and descends, instead of taking the
+    offset for contact (and regulating the force on it)."""
+    threshold = core.cfg.control.contact_threshold_n
+    t = _in_the_air(core, 0.02, wrench_z_n=threshold + 0.2)
+    reply = cmd(core, "approach", t)
+    assert reply.accepted and reply.state == "approach", reply
+    assert core.tare_wrench_p[2] == pytest.approx(threshold + 0.2)
+    out = core.control_step(t + 0.0005)
+    assert not out.contact and core.workflow.state == "approach"
+    assert any(e.kind == "tare" for e in core.drain_events())
+
+
+def test_a_force_far_beyond_the_rest_offset_with_the_tip_in_the_air_refuses_the_approach(core):
+    from backend.core import UNTARED_FORCE_BIAS_N
+
+    threshold = core.cfg.control.contact_threshold_n
+    t = _in_the_air(core, 0.02, wrench_z_n=threshold + UNTARED_FORCE_BIAS_N + 2.0)
+    reply = cmd(core, "approach", t)
+    assert not reply.accepted and reply.state == "idle"
+    seen = re.search(r"the cameras see the probe tip (\d+) mm above the skin", reply.reason)
+    assert seen and 17 <= int(seen[1]) <= 23, reply.reason  # 20 mm, within the bench's mounting error
+    assert not core.tare_wrench_p.any(), "nothing absorbed into the tare"
+
+
+def test_a_light_touch_seen_by_the_cameras_is_not_tared_away(core):
+    """The tip on the skin (1.5 mm pressed in) with 2 N: contact, no tare before it."""
+    threshold = core.cfg.control.contact_threshold_n
+    t = _in_the_air(core, -0.0015, wrench_z_n=threshold + 1.0)
+    reply = cmd(core, "approach", t)
+    assert reply.accepted and reply.state == "contact", reply
+    assert not core.tare_wrench_p.any()

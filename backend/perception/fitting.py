@@ -290,10 +290,7 @@ class SurfaceFit:
             refused (:class:`InvalidInput`).
         """
         P = np.asarray(points_b, dtype=np.float64).reshape(-1, 3)
-        L = (P - self.T_b_l[:3, 3]) @ self.T_b_l[:3, :3]
-        x, y, z = L[:, 0], L[:, 1], L[:, 2]
-        a = self.coeffs
-        r = z - (a[0] + a[1] * x + a[2] * y + a[3] * x * x + a[4] * x * y + a[5] * y * y)
+        r = height_above(self.T_b_l, self.coeffs, P)
         if groups is not None:
             g = _as_groups(groups, len(P))
             unseen = sorted(set(np.unique(g).tolist()) - set(self.group_offsets_m))
@@ -307,6 +304,15 @@ class SurfaceFit:
                     table[label] = offset
             r -= table[g]
         return r
+
+
+def height_above(T_b_l: np.ndarray, coeffs: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """(N,) height (m) of each of ``points_b`` (N, 3) in {b} above the quadric ``coeffs`` (6,) of the
+    local frame ``T_b_l`` (4, 4), measured along z_l (out of the body: positive above the skin)."""
+    L = (np.asarray(points_b, dtype=np.float64).reshape(-1, 3) - T_b_l[:3, 3]) @ T_b_l[:3, :3]
+    x, y, z = L[:, 0], L[:, 1], L[:, 2]
+    a = coeffs
+    return z - (a[0] + a[1] * x + a[2] * y + a[3] * x * x + a[4] * x * y + a[5] * y * y)
 
 
 # --------------------------------------------------------------------------------------------------
