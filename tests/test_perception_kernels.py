@@ -120,6 +120,54 @@ def test_lu_solve_matches_numpy_and_reports_a_singular_matrix(seed: int, n: int)
     assert not kernels.solve_lu(S, b.copy(), x)
 
 
+@settings(deadline=None, max_examples=30, derandomize=True)
+@given(values=st.lists(st.integers(-5, 5) | st.floats(-1.0, 1.0), min_size=1, max_size=60))
+def test_median_is_the_one_np_median_gives(values: list[float]) -> None:
+    a = np.asarray(values, dtype=np.float64)
+    assert kernels.median(np.concatenate([a, [99.0]]), len(a)) == np.median(a)  # the first m values only
+
+
+def _reweight_numpy(A: np.ndarray, z: np.ndarray, solves: int, c: float, floor: float) -> np.ndarray:
+    """The indentation refit's reweighting as numpy statements (kernels.reweight's docstring)."""
+    w = np.ones(len(z))
+    for _ in range(solves):
+        Aw = A * w[:, None]
+        M = Aw.T @ A
+        d = np.sqrt(np.diag(M))
+        coef = np.linalg.solve(M / np.outer(d, d), (Aw.T @ z) / d) / d
+        r = z - A @ coef
+        live = r[w > 0]
+        scale = max(1.4826 * float(np.median(np.abs(live - np.median(live)))), floor)
+        u = r / (c * scale)
+        w = np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+    return w
+
+
+@settings(deadline=None, max_examples=25, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(20, 400), k=st.integers(1, 14), solves=st.integers(1, 6))
+def test_reweight_matches_its_numpy_statement(seed: int, n: int, k: int, solves: int) -> None:
+    rng = np.random.default_rng(seed)
+    A = np.column_stack([np.ones(n), rng.uniform(-1, 1, (n, k - 1))])
+    z = A @ rng.normal(size=k) + rng.normal(0, 0.01, n)
+    outliers = rng.random(n) < 0.15
+    z[outliers] += rng.normal(0, 0.5, int(outliers.sum()))
+    w = np.ones(n)
+    assert kernels.reweight(A, z, solves, 4.685, 1e-4, w) == kernels.REWEIGHT_OK
+    np.testing.assert_allclose(w, _reweight_numpy(A, z, solves, 4.685, 1e-4), rtol=1e-9, atol=1e-9)
+    if n >= 100:  # gross outliers are cut
+        assert (w[outliers] < 0.5).mean() > 0.5
+
+
+def test_reweight_reports_an_unconstrained_and_a_singular_solve() -> None:
+    rng = np.random.default_rng(3)
+    A = np.column_stack([np.ones(50), rng.uniform(-1, 1, 50), np.zeros(50)])
+    w = np.ones(50)
+    assert kernels.reweight(A, rng.normal(size=50), 2, 4.685, 1e-4, w) == kernels.REWEIGHT_UNCONSTRAINED
+    assert (w == 1.0).all()
+    twin = np.column_stack([np.ones(50), np.ones(50)])  # two equal columns: exactly singular
+    assert kernels.reweight(twin, rng.normal(size=50), 2, 4.685, 1e-4, w) == kernels.REWEIGHT_SINGULAR
+
+
 # --------------------------------------------------------------------------------------------------
 # the whole fit against a plain numpy version of the documented algorithm (defaults, one sheet)
 

@@ -41,8 +41,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from backend.perception import kernels
 from backend.perception.errors import DegenerateGeometry, InvalidInput, TooFewPoints
 from backend.perception.fitting import OWN_OFFSET_FRACTION, FitOptions, SurfaceFit
+
+UNCONSTRAINED = "the indentation refit has an unknown that no patch point constrains"
+SINGULAR = "the indentation refit's normal equations are singular"
 
 
 @dataclass(frozen=True)
@@ -161,23 +165,16 @@ def _sinks(coef: np.ndarray, sides: dict[str, list[np.ndarray]], first: int) -> 
     return out
 
 
-def _solve(
-    A: np.ndarray, b: np.ndarray, w: np.ndarray, max_condition: float, *, check: bool = True
-) -> tuple[np.ndarray, float]:
+def _solve(A: np.ndarray, b: np.ndarray, w: np.ndarray, max_condition: float) -> tuple[np.ndarray, float]:
     """(x, condition number): weighted least squares of A (n, k) x = b (n,) with weights w (n,), on
-    columns scaled to unit norm; DegenerateGeometry when the normal equations are singular or (with
-    ``check``; else the condition number is not computed and NaN is returned) ill-conditioned."""
+    columns scaled to unit norm; DegenerateGeometry when the normal equations are singular or
+    ill-conditioned (condition number above ``max_condition``)."""
     Aw = A * w[:, None]
     M = Aw.T @ A
     d = np.sqrt(np.diag(M))
     if not (d > 0).all():
-        raise DegenerateGeometry("the indentation refit has an unknown that no patch point constrains")
+        raise DegenerateGeometry(UNCONSTRAINED)
     Ms = M / np.outer(d, d)
-    if not check:
-        try:
-            return np.linalg.solve(Ms, (Aw.T @ b) / d) / d, math.nan
-        except np.linalg.LinAlgError:
-            raise DegenerateGeometry("the indentation refit's normal equations are singular") from None
     cond = float(np.linalg.cond(Ms))
     if not cond <= max_condition:
         raise DegenerateGeometry(
@@ -185,16 +182,10 @@ def _solve(
             f"max_condition = {max_condition:g}: the points outside the indentation zone do not determine "
             "the skin and its deflection apart"
         )
-    return np.linalg.solve(Ms, (Aw.T @ b) / d) / d, cond
-
-
-def _tukey(r: np.ndarray, w: np.ndarray, c: float, min_scale_m: float) -> np.ndarray:
-    """Tukey's biweight of residuals r with the scale from their median absolute deviation over the
-    points of weight w > 0 (at least min_scale_m)."""
-    live = r[w > 0]
-    scale = max(1.4826 * float(np.median(np.abs(live - np.median(live)))), min_scale_m)
-    u = r / (c * scale)
-    return np.where(np.abs(u) < 1.0, (1.0 - u * u) ** 2, 0.0)
+    try:
+        return np.linalg.solve(Ms, (Aw.T @ b) / d) / d, cond
+    except np.linalg.LinAlgError:
+        raise DegenerateGeometry(SINGULAR) from None
 
 
 def refit(
@@ -244,9 +235,13 @@ def _robust_solve(
     fit: ``max_iter + 2`` reweightings from uniform weights, then the final solve (the only one whose
     condition is checked: the reweightings only move the weights)."""
     w = np.ones(len(z))
-    for _ in range(opts.max_iter + 2):
-        coef, _ = _solve(A, z, w, cfg.max_condition, check=False)
-        w = _tukey(z - A @ coef, w, opts.tukey_c, opts.min_scale_m)
+    status = kernels.reweight(
+        np.ascontiguousarray(A), np.ascontiguousarray(z), opts.max_iter + 2, opts.tukey_c, opts.min_scale_m, w
+    )
+    if status == kernels.REWEIGHT_UNCONSTRAINED:
+        raise DegenerateGeometry(UNCONSTRAINED)
+    if status == kernels.REWEIGHT_SINGULAR:
+        raise DegenerateGeometry(SINGULAR)
     m, n_in = len(z), int(np.count_nonzero(w > 0))
     if n_in < max(opts.min_points, opts.min_inlier_fraction * m):
         raise DegenerateGeometry(

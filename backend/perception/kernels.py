@@ -231,6 +231,83 @@ def solve_lu(A: np.ndarray, b: np.ndarray, x: np.ndarray) -> bool:
     return True
 
 
+@numba.njit(numba.float64(_F64, numba.int64), cache=True)
+def median(a: np.ndarray, m: int) -> float:
+    """The median of the first ``m`` (≥ 1) values of ``a`` as ``np.median`` gives it (the mean of the two
+    middle values on an even count); those values are reordered."""
+    hi = kth_smallest(a[:m], m // 2)
+    if m % 2:
+        return hi
+    lo = a[0]
+    for i in range(1, m // 2):  # after the selection the m // 2 smallest lie before index m // 2
+        lo = max(lo, a[i])
+    return 0.5 * (lo + hi)
+
+
+REWEIGHT_OK = 0
+REWEIGHT_UNCONSTRAINED = 1  # a column with no weight on it: an unknown no point constrains
+REWEIGHT_SINGULAR = 2  # the scaled normal equations are exactly singular
+
+
+@numba.njit(
+    numba.int64(_F64_2D, _F64, numba.int64, numba.float64, numba.float64, _F64), cache=True, nogil=True
+)
+def reweight(A: np.ndarray, z: np.ndarray, solves: int, c: float, min_scale: float, w: np.ndarray) -> int:
+    """Iteratively reweighted least squares of ``A`` (n, k) x = ``z`` (n,): ``solves`` times, solve the
+    weighted normal equations on columns scaled to unit norm, then set ``w`` (n,; in: the start weights)
+    to Tukey's biweight with constant ``c`` of the residuals, on the scale 1.4826 × the median absolute
+    deviation (about their median) of the residuals of the points of positive weight, at least
+    ``min_scale``. The indentation refit's reweighting (:mod:`backend.perception.indentation`); returns
+    REWEIGHT_OK, or the status of the solve that failed (``w`` then holds the weights it was given)."""
+    n, k = A.shape
+    M = np.empty((k, k))
+    rhs, x, d = np.empty(k), np.empty(k), np.empty(k)
+    r, scratch = np.empty(n), np.empty(n)
+    for _ in range(solves):
+        M[:, :] = 0.0
+        rhs[:] = 0.0
+        for i in range(n):
+            wi = w[i]
+            if wi == 0.0:
+                continue
+            for a in range(k):
+                f = wi * A[i, a]
+                rhs[a] += f * z[i]
+                for b in range(a, k):
+                    M[a, b] += f * A[i, b]
+        for a in range(k):
+            if not M[a, a] > 0.0:
+                return REWEIGHT_UNCONSTRAINED
+            d[a] = math.sqrt(M[a, a])
+        for a in range(k):
+            rhs[a] /= d[a]
+            for b in range(a, k):
+                M[a, b] /= d[a] * d[b]
+                M[b, a] = M[a, b]
+        if not solve_lu(M, rhs, x):
+            return REWEIGHT_SINGULAR
+        m = 0
+        for i in range(n):
+            t = z[i]
+            for a in range(k):
+                t -= A[i, a] * (x[a] / d[a])
+            r[i] = t
+            if w[i] > 0.0:
+                scratch[m] = t
+                m += 1
+        centre = median(scratch, m)
+        m = 0
+        for i in range(n):
+            if w[i] > 0.0:
+                scratch[m] = abs(r[i] - centre)
+                m += 1
+        inv = 1.0 / (c * max(MAD_TO_SIGMA * median(scratch, m), min_scale))
+        for i in range(n):
+            t = r[i] * inv
+            w[i] = (1.0 - t * t) ** 2 if abs(t) < 1.0 else 0.0
+    return REWEIGHT_OK
+
+
 @numba.njit(numba.void(_F64, _F64, _F64, _F64, _I64, numba.int64, _F64_2D), cache=True)
 def normal_equations(u, v, w, wts, col, k, G):
     """Lower triangle of the weighted normal equations ``Xᵀ·diag(wts)·X`` into G (nu + 1, nu + 1) of the
