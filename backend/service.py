@@ -29,7 +29,7 @@ import numpy as np
 from backend.console_info import console_entries
 from backend.core import BackendCore
 from backend.loopstats import LoopStats
-from backend.recorder import Recorder, RecorderError
+from backend.recorder import Recorder, RecorderError, flat_metadata
 from bus import keys
 from bus.lifecycle import announce_ready, compute_priority, request_realtime, shutdown_event
 from bus.messages import Command, CommandReply, to_dict
@@ -75,7 +75,13 @@ class BackendService:
         self.bus = bus
         self.period = 1.0 / control_hz
         self.stats = LoopStats(self.period)
-        self.recorder = Recorder(bus.session, bus.prefix, record_dir)
+        self.recorder = Recorder(
+            bus.session,
+            bus.prefix,
+            record_dir,
+            calibration=core.calibration,
+            metadata={"config": flat_metadata(core.cfg)},
+        )
         self._camera_new = threading.Event()
         self._bmode_new = threading.Event()
         self._stop = threading.Event()
@@ -112,9 +118,14 @@ class BackendService:
             data.update(console_entries(self.core.cfg, None if bmode is None else bmode.fan))
             return CommandReply(name="status", accepted=True, state=str(data.get("state", "")), data=data)
         if cmd.name in ("record_start", "record_stop"):
+            scenario = cmd.args.get("scenario")
+            if scenario is not None and not isinstance(scenario, dict):
+                return CommandReply(
+                    name=cmd.name, accepted=False, reason=f"scenario must be an object, got {scenario!r}"
+                )
             try:
                 info = (
-                    self.recorder.start(str(cmd.args.get("name", "")))
+                    self.recorder.start(str(cmd.args.get("name", "")), scenario=scenario)
                     if cmd.name == "record_start"
                     else self.recorder.stop()
                 )

@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run an experiment on the twin: surface-models | flat | phantom | respiration",
     ),
     "keys": ("omnitilt.status", "print the bus key table"),
+    "record": ("omnitilt.record", "start | stop | status a bus recording (MCAP, Foxglove channels)"),
+    "analyze": ("omnitilt.analyze", "the paper's metrics from a recording: tilt, normal, force, scores"),
 }
 
 

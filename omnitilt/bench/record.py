@@ -1,0 +1,211 @@
+"""``omnitilt bench record``: the recorder's writer on full-rate traffic, offline (no bus needed).
+
+It writes a full-rate message mix (real messages at the default device rates, one camera frame in ten
+as the recorder keeps them) into a real MCAP file with the recorder's own writer as fast as it can,
+and reports records per second, how many seconds of full-rate traffic one second of writing keeps up
+with, the CPU share full-rate recording costs and the file size per minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: default device rates of a full system (Hz): the FR3 state, the joint command, the 100 Hz state
+#: copy, the twin's truth, B-mode, each camera, the surface, the status and the scores
+FULL_RATES_HZ = {
+    "robot/state": 1000.0,
+    "robot/command": 1000.0,
+    "robot/state_low": 100.0,
+    "sim/truth": 100.0,
+    "ultrasound/bmode": 25.0,
+    "camera/left/rgbd": 30.0,
+    "camera/right/rgbd": 30.0,
+    "backend/surface": 30.0,
+    "backend/status": 20.0,
+    "backend/score": 25.0,
+}
+
+
+def full_rate_messages(seconds: float, *, camera: tuple[int, int] = (848, 480)) -> list[tuple[str, bytes]]:
+    """``seconds`` of full-rate traffic (relative key, wire bytes) in time order, as the recorder keeps
+    it (one camera frame in 10). camera: (width, height) of the depth images."""
+    from bus import messages as m
+
+    rng = np.random.default_rng(0)
+    w, h = camera
+    T = np.eye(4)
+    T[:3, 3] = [0.45, 0.0, 0.25]
+    K = np.array([[w * 0.5, 0.0, w / 2], [0.0, w * 0.5, h / 2], [0.0, 0.0, 1.0]])
+    depth = rng.integers(1000, 3000, (h, w), dtype=np.uint16)
+    color = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    pixels = rng.integers(0, 255, (300, 400), dtype=np.uint8)  # noise: the JPEG encoder's worst case
+    cloud = rng.normal(0.0, 0.05, (8000, 3)).astype(np.float32)
+    rgb = rng.integers(0, 255, (8000, 3), dtype=np.uint8)
+    n = np.array([0.0, 0.0, 1.0])
+
+    def make(key: str, seq: int, t: float) -> Any:
+        if key.startswith("robot/state"):
+            return m.RobotState(
+                seq=seq, stamp_s=t, q=np.zeros(7), dq=np.zeros(7), T_b_p=T, wrench_p=np.zeros(6)
+            )
+        if key == "robot/command":
+            return m.JointVelocityCommand(seq=seq, stamp_s=t, dq=np.zeros(7))
+        if key == "sim/truth":
+            return m.Truth(
+                seq=seq,
+                stamp_s=t,
+                normal_b=n,
+                contact_b=T[:3, 3],
+                tilt_rad=0.1,
+                inplane_rad=0.0,
+                force_n=5.0,
+                in_contact=True,
+                scene="bench",
+            )
+        if key == "ultrasound/bmode":
+            return m.BmodeFrame(
+                seq=seq,
+                stamp_s=t,
+                pixels=pixels,
+                pixel_spacing_m=np.array([2e-4, 2e-4]),
+                fan=np.array([-20.0, 200.0, 0.6, 320.0]),
+            )
+        if key.endswith("/rgbd"):
+            return m.RgbdFrame(
+                camera_id=key.split("/")[1],
+                seq=seq,
+                stamp_s=t,
+                depth_scale_m=1e-4,
+                K=K,
+                depth=depth,
+                color=color,
+            )
+        if key == "backend/surface":
+            return m.SurfaceEstimate(
+                seq=seq,
+                stamp_s=t,
+                valid=True,
+                cloud_b=cloud,
+                cloud_rgb=rgb,
+                T_b_l=T,
+                coeffs=np.zeros(6),
+                normal_b=n,
+                tip_b=T[:3, 3],
+            )
+        if key == "backend/status":
+            return m.ControlStatus(
+                seq=seq,
+                stamp_s=t,
+                state="track",
+                enabled=True,
+                force_n=5.0,
+                force_setpoint_n=5.0,
+                tilt_rad=0.1,
+                tilt_target_rad=0.1,
+                inplane_rad=0.0,
+                a_cur=-n,
+                a_des=-n,
+                normal_b=n,
+                surface_age_s=0.03,
+            )
+        return m.ImageScore(
+            seq=seq, stamp_s=t, frame_stamp_s=t, tilt_rad=0.1, inplane_rad=0.0, score=0.5, intensity=80.0
+        )
+
+    events: list[tuple[float, str]] = []
+    for key, hz in FULL_RATES_HZ.items():
+        every = 10 if key.endswith("/rgbd") else 1
+        events += [(i / hz, key) for i in range(0, int(seconds * hz), every)]
+    events.sort()
+    cache: dict[str, bytes] = {}
+    out = []
+    for i, (t, key) in enumerate(events):
+        if key in ("ultrasound/bmode", "backend/surface") or key.endswith("/rgbd"):
+            payload = cache.get(key) or cache.setdefault(key, make(key, i, t).encode())  # big: one encoding
+        else:
+            payload = make(key, i, 1.7e9 + t).encode()
+        out.append((key, payload))
+    return out
+
+
+def bench(
+    seconds: float, *, camera: tuple[int, int] = (848, 480), path: Path | None = None
+) -> dict[str, Any]:
+    """Write ``seconds`` of full-rate traffic with the recorder's writer into an MCAP file and time it.
+
+    Returns records (bus messages), foxglove (Foxglove messages), wall_s, cpu_s (this process's CPU
+    time), core_share (the fraction of one core that full-rate recording costs: cpu_s / seconds; on a
+    shared machine the wall time depends on what else runs, this does not), records_per_s, the
+    full-rate demand (records/s) and realtime_factor = seconds of traffic written per second of wall
+    time (> 1: the writer keeps up), the file size (bytes) and rate (MB per minute of traffic), and the
+    file's path (kept only when ``path`` is given; otherwise written to a temporary file, then removed)."""
+    from backend.recorder import McapRecording
+    from bus.calibration import load_calibration
+
+    if path is None:  # a file of its own, removed afterwards
+        with tempfile.TemporaryDirectory() as d:
+            result = bench(seconds, camera=camera, path=Path(d) / "bench.mcap")
+        result["path"] = ""
+        return result
+    traffic = full_rate_messages(seconds, camera=camera)
+    target = path
+    cal = load_calibration()
+    with open(target, "wb") as f:
+        rec = McapRecording(f, prefix="omnitilt", calibration=cal)
+        t0, cpu0 = time.perf_counter(), time.process_time()
+        last_flush = t0
+        for i, (key, payload) in enumerate(traffic):
+            rec.write(f"omnitilt/{key}", payload, 1_700_000_000_000_000_000 + i)
+            now = time.perf_counter()
+            if now - last_flush >= 0.5:
+                rec.flush()
+                last_flush = now
+        rec.finish()
+        wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    size = target.stat().st_size
+    return {
+        "records": rec.messages,
+        "foxglove": rec.foxglove,
+        "skipped": rec.skipped,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "core_share": cpu / seconds,
+        "records_per_s": rec.messages / wall,
+        "demand_per_s": len(traffic) / seconds,
+        "realtime_factor": seconds / wall,
+        "bytes": size,
+        "mb_per_min": size / seconds * 60.0 / 1e6,
+        "path": str(target),
+    }
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="omnitilt bench record", description=__doc__)
+    parser.add_argument("--seconds", type=float, default=5.0, help="seconds of full-rate traffic to write")
+    parser.add_argument("--camera", default="848x480", help="depth image size WxH")
+    parser.add_argument("--out", default=None, metavar="FILE", help="keep the written MCAP file here")
+    parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    args = parser.parse_args(argv)
+    try:
+        w, h = (int(x) for x in args.camera.lower().split("x"))
+    except ValueError:
+        parser.error(f"--camera {args.camera!r} is not WxH, e.g. 848x480")
+    result = bench(args.seconds, camera=(w, h), path=Path(args.out) if args.out else None)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(
+            f"{result['records']} bus records + {result['foxglove']} Foxglove messages in "
+            f"{result['wall_s']:.2f} s: {result['records_per_s']:.0f} records/s sustained, "
+            f"full rate needs {result['demand_per_s']:.0f}/s (real-time factor "
+            f"{result['realtime_factor']:.2f}); CPU {result['cpu_s']:.2f} s = "
+            f"{result['core_share']:.2f} of a core at full rate; {result['mb_per_min']:.0f} MB per minute"
+        )
+    return 0
