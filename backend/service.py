@@ -248,6 +248,12 @@ def main(argv: list[str]) -> int:
     )
     parser.add_argument("--record-dir", default="runs", help="where record_start writes recordings")
     parser.add_argument("--presets-dir", default=None, help="where view presets are saved")
+    parser.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE",
+        help="wrist calibration file (default: the newest versioned file in static/calibration/, else default.json)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -264,7 +270,15 @@ def main(argv: list[str]) -> int:
         return 2
     sys.setswitchinterval(2e-4)
     stop = shutdown_event()
-    core = BackendCore(cfg, presets_dir=args.presets_dir)
+    from bus.calibration import CalibrationError, load_calibration, newest_calibration_path
+
+    try:
+        calibration = load_calibration(args.calibration or newest_calibration_path())
+    except CalibrationError as exc:
+        print(f"omnitilt backend: {exc}", file=sys.stderr)
+        return 2
+    logging.getLogger("omnitilt.backend").info("calibration %s", calibration.source)
+    core = BackendCore(cfg, presets_dir=args.presets_dir, calibration=calibration)
     if args.rt_priority:  # before the session: zenoh's threads, which deliver the inputs, inherit it
         request_realtime(args.rt_priority, "the backend's control loop and bus threads")
     try:

@@ -11,12 +11,18 @@ A calibration holds, in metres, with ``T_a_b`` mapping coordinates in ``{b}`` to
   biases the normal in the probe frame); identity when the file has none.
 
 Fusion (eq. 2): ``P_b = T_b_p · T_p_cl · (P_cl ∪ T_cl_cr · P_cr)``.
+
+Versions: ``default.json`` is the nominal (typed-in) calibration; the calibration procedures
+(``omnitilt calibrate``) write versioned files ``calibration-<UTC time>-<procedure>.json`` beside it,
+each with a ``provenance`` section (date, procedure, board, camera serials, residuals, views used).
+:func:`newest_calibration_path` is the newest versioned file, else ``default.json``.
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +31,7 @@ import numpy as np
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 CALIBRATION_DIR = STATIC_DIR / "calibration"
 DEFAULT_CALIBRATION = CALIBRATION_DIR / "default.json"
+VERSIONED_PREFIX = "calibration-"  # versioned files: calibration-YYYYMMDDTHHMMSS_ffffffZ-<procedure>.json
 
 
 class CalibrationError(ValueError):
@@ -41,6 +48,7 @@ class Calibration:
     probe: dict[str, Any] = field(default_factory=dict)
     source: str = ""
     R_p_normal_correction: np.ndarray = field(default_factory=lambda: np.eye(3))
+    provenance: dict[str, Any] = field(default_factory=dict)
 
     @property
     def T_p_cr(self) -> np.ndarray:
@@ -120,7 +128,31 @@ def load_calibration(path: str | Path | None = None) -> Calibration:
         probe=dict(data.get("probe", {})),
         source=str(p),
         R_p_normal_correction=correction,
+        provenance=dict(data.get("provenance", {})),
     )
+
+
+def versioned_name(stamp_utc: datetime, procedure: str) -> str:
+    """The file name of a calibration written at ``stamp_utc`` (an aware UTC datetime) by ``procedure``;
+    names sort in time order."""
+    if stamp_utc.utcoffset() != timedelta(0):
+        raise CalibrationError(f"versioned calibration stamps are UTC, got {stamp_utc.isoformat()}")
+    if not procedure.replace("-", "").isalnum():
+        raise CalibrationError(f"procedure name {procedure!r} must be letters, digits and '-'")
+    return f"{VERSIONED_PREFIX}{stamp_utc:%Y%m%dT%H%M%S_%f}Z-{procedure}.json"
+
+
+def newest_calibration_path(directory: str | Path | None = None) -> Path:
+    """The newest versioned calibration file in ``directory`` (default ``static/calibration/``), or
+    ``default.json`` there when it holds none."""
+    d = Path(directory) if directory is not None else CALIBRATION_DIR
+    versioned = sorted(d.glob(f"{VERSIONED_PREFIX}*.json"))
+    return versioned[-1] if versioned else d / DEFAULT_CALIBRATION.name
+
+
+def load_newest_calibration(directory: str | Path | None = None) -> Calibration:
+    """:func:`load_calibration` of :func:`newest_calibration_path`."""
+    return load_calibration(newest_calibration_path(directory))
 
 
 ROBOT_LIMITS = STATIC_DIR / "robot" / "fr3_limits.json"

@@ -26,6 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "run an experiment on the twin: surface-models | flat | phantom | respiration",
     ),
     "keys": ("omnitilt.status", "print the bus key table"),
+    "calibrate": ("omnitilt.calibrate", "calibrate the wrist on the twin: stereo | hand-eye | probe"),
     "record": ("omnitilt.record", "start | stop | status a bus recording (MCAP, Foxglove channels)"),
     "analyze": ("omnitilt.analyze", "the paper's metrics from a recording: tilt, normal, force, scores"),
 }

@@ -408,6 +408,7 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
                 "--control-hz",
                 str(args.control_hz),
                 *(["--config", args.config] if args.config else []),
+                *(["--calibration", args.calibration] if args.calibration else []),
             ],
             restart=policy,
             cpus=pinned.get("backend", ()),
@@ -560,6 +561,13 @@ def main(argv: list[str]) -> int:
     )
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
     parser.add_argument("--config", default=None, help="backend configuration TOML file")
+    parser.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE",
+        help="the backend's wrist calibration (default: the newest in static/calibration/); the twin's "
+        "true mounting is drawn around default.json regardless",
+    )
     parser.add_argument(
         "--bus", default=os.environ.get("OMNITILT_BUS", "tcp/127.0.0.1:7447"), help="zenoh hub endpoint"
     )

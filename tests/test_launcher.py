@@ -237,6 +237,7 @@ def _sim_children(hub: str) -> list[ChildSpec]:
         allowed_origin=["https://proxy.example"],
         pin_realtime=True,
         nice=-10,
+        calibration=None,
     )
     return sim_children(args)
 

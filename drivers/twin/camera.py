@@ -34,6 +34,7 @@ from drivers.twin.kernels import LABEL_SKIN as LABEL_SKIN
 from drivers.twin.kernels import LABEL_TABLE as LABEL_TABLE
 
 if TYPE_CHECKING:  # the scenario module imports the mode table from here
+    from drivers.twin.board import TableBoard
     from drivers.twin.body import SceneGeometry
     from drivers.twin.scenario import Cameras
 
@@ -271,9 +272,12 @@ class D405:
         T_body_p: np.ndarray,
         scene: SceneGeometry,
         skin: ProbeOnSkin,
+        board: tuple[TableBoard, np.ndarray] | None = None,
     ) -> RgbdFrame:
         """The frame this camera sees with the probe at ``T_body_p`` (4, 4) in a ``SceneGeometry``, the
-        probe acting on the skin as ``skin`` says; stamped ``stamp_s``."""
+        probe acting on the skin as ``skin`` says; stamped ``stamp_s``. ``board``: a calibration board
+        and its pose T_p_bd (4, 4) in {p}, drawn into the colour image (None: no board, and the frame
+        is exactly what it is without one)."""
         cfg, mode = self.cfg, self.mode
         W, H = mode.width, mode.height
         N = W * H
@@ -291,6 +295,10 @@ class D405:
         kernels.camera_colour(
             t, label, x_pt, y_pt, noise, tex.image, tex.texel_map, self._palette, color.reshape(N, 3)
         )
+        if board is not None:
+            board_rng = np.random.default_rng(np.random.SeedSequence([self._seed, 305, self._index, seq]))
+            T_c_bd = np.linalg.inv(self.T_p_c) @ board[1]
+            board[0].paint(color, t.reshape(H, W), self.K, T_c_bd, board_rng)
         if cfg.flying_pixel_fraction > 0:
             self._flying_pixels(t.reshape(H, W), label.reshape(H, W), rng)
         if self._has_field:

@@ -27,6 +27,7 @@ from bus.calibration import Calibration, CalibrationError, load_calibration
 from bus.messages import BmodeFrame, RgbdFrame, RobotState, Truth
 from drivers.twin import geometry as g
 from drivers.twin import kernels
+from drivers.twin.board import TableBoard
 from drivers.twin.body import Patient
 from drivers.twin.camera import D405, D405_MODES, Housing, SkinTexture
 from drivers.twin.contact import NO_CONTACT, ContactModel, ContactState, face_half_length, face_points
@@ -115,6 +116,8 @@ class Twin:
             probe["housing_radius_m"], -HOUSING_GAP_M, -HOUSING_GAP_M - sc.probe.housing_length_m
         )
         self._cameras: dict[str, D405] | None = None
+        #: a calibration board on the table, drawn in the colour images (None: none; :meth:`place_board`)
+        self.board: TableBoard | None = None
         self._window_xy = sc.phantom.window_xy_m if sc.body.anatomy == "phantom" else (0.0, 0.0)
         self._bmode_sim = None
         self._t_ns = 0
@@ -308,7 +311,10 @@ class Twin:
             skin = self.imprint.at(self.patient, self.patient.T_pt_body @ T_body_p, curvature)
             seq = self._seq[cid]
             self._seq[cid] = seq + 1
-            frames.append(self.cameras[cid].render(seq, stamp + self.stamp_offset_s, T_body_p, scene, skin))
+            board = None if self.board is None else (self.board, g.inv(T_b_p) @ self.board.T_b_bd)
+            frames.append(
+                self.cameras[cid].render(seq, stamp + self.stamp_offset_s, T_body_p, scene, skin, board)
+            )
         return frames
 
     def bmode_simulator(self):
@@ -460,6 +466,12 @@ class Twin:
         self.servo.reset(q)
         self._settle(unload=True)
         self.clock.clear(self._t_ns, self._T_b_p)
+
+    def place_board(self, board: TableBoard | None) -> None:
+        """Lay a calibration board on the table (its pose is its own ``T_b_bd``), or take it away
+        (None). The cameras draw it from the next frame on (in :meth:`camera_frames`; the render worker
+        process draws no board)."""
+        self.board = board
 
     def set_joint_positions(self, q: np.ndarray) -> None:
         """Put the arm at joint positions ``q`` (7,) rad, at rest (within the FR3 limits); the cameras'
