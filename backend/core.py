@@ -35,7 +35,7 @@ from backend.control import Controller, ControlOutput, ControlTarget, RobotModel
 from backend.control.errors import ControlError
 from backend.perception import NormalFilter, Perception, PerceptionResult, StampLagEstimator
 from backend.perception.fitting import height_above
-from backend.safety import SafetyDecision, SafetyInputs, SafetySupervisor
+from backend.safety import UNTARED_FORCE_BIAS_N, SafetyDecision, SafetyInputs, SafetySupervisor
 from backend.scoring import fan_roi_mask, score_intensity, score_s4c
 from backend.workflow import CONTACT_STATES, Observation, PresetStore, Refused, Workflow
 from bus.calibration import Calibration, load_calibration
@@ -68,9 +68,9 @@ NAN3 = np.full(3, np.nan)
 DEGRADED_FRACTION = 0.8  # a stream below this fraction of its nominal rate is reported as degraded ...
 RECOVERED_FRACTION = 0.9  # ... until it is back above this fraction (no flapping at the edge)
 TARE_STATES = 50  # robot states averaged for the force tare (50 ms at 1 kHz)
-UNTARED_FORCE_BIAS_N = 3.0  # an untared FR3 force reading may be off by this much at rest (N)
-TARE_CLEARANCE_M = 0.005  # the cameras see the tip at least this far above the skin: it is in the air
-TARE_SURFACE_MAX_AGE_S = 0.5  # ... judged on a fitted surface no older than this
+TARE_CLEARANCE_M = 0.002  # the cameras see the tip at least this far above the skin: it is in the air
+TARE_SURFACE_MAX_AGE_S = 0.2  # ... judged on a fitted surface no older than this (breathing moves the skin)
+TOUCH_CLEARANCE_M = 0.001  # the cameras see the tip this close to the skin (or in it): it touches
 TILT_MAX_GAP_S = 0.1  # a B-mode frame further than this from every control step has no known tilt
 TURN_RATE_HALF_S = 0.01  # the probe's angular velocity at an exposure: poses this far before and after
 
@@ -717,7 +717,7 @@ class BackendCore:
                     dq=np.zeros(7),
                     source_stamp_s=source,
                 )
-            inputs = self._safety_inputs(now_s, state)
+            inputs = self._safety_inputs(now_s, state, obs)
             decision = self.supervisor.check(inputs, out, target)
             self._out = out
             self._out_normal = surface.normal_b if surface is not None else None
@@ -745,7 +745,7 @@ class BackendCore:
             return bool(out.contact)
         return force_n > self.cfg.control.contact_threshold_n + UNTARED_FORCE_BIAS_N
 
-    def _safety_inputs(self, now_s: float, state: RobotState) -> SafetyInputs:
+    def _safety_inputs(self, now_s: float, state: RobotState, obs: Observation) -> SafetyInputs:
         watched = self.cfg.safety.stream_kinds
         return SafetyInputs(
             t=now_s,
@@ -757,7 +757,17 @@ class BackendCore:
             alive={name: up for name, up in self._alive.items() if name in DRIVER_NAMES},
             estop=self._estop,
             robot_mode=state.mode,
+            force_uncertainty_n=self._force_uncertainty_n(obs),
         )
+
+    def _force_uncertainty_n(self, obs: Observation) -> float:
+        """How far the force reading may be off (N): 0 once tared; before a tare the arm's rest offset
+        UNTARED_FORCE_BIAS_N, unless the cameras see the tip within TOUCH_CLEARANCE_M of the skin (a
+        reading there is taken at its word: a light touch must count as pressing)."""
+        if self._tare.any():
+            return 0.0
+        clearance = self._tip_clearance_m(obs)
+        return 0.0 if clearance is not None and clearance <= TOUCH_CLEARANCE_M else UNTARED_FORCE_BIAS_N
 
     def _note_safety(self, now_s: float, decision: SafetyDecision) -> None:
         codes = tuple(sorted(r.code for r in decision.reasons))

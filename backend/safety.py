@@ -207,6 +207,9 @@ class SafetyReason:
         return {"code": self.code, "action": self.action, "text": self.text}
 
 
+UNTARED_FORCE_BIAS_N = 3.0  # an untared FR3 force reading may be off by this much at rest (N)
+
+
 @dataclass(eq=False)
 class SafetyInputs:
     """What the supervisor looks at in one step.
@@ -219,7 +222,8 @@ class SafetyInputs:
         ``SafetyConfig.stream_kinds``. alive: {driver name: liveliness token present}.
     estop: an e-stop is pressed on an authorised console. values_finite: the shell found every number
         it decoded this step finite. robot_mode: the robot driver's ``RobotState.mode`` ("ok" unless it
-        reacts by itself or is in error).
+        reacts by itself or is in error). force_uncertainty_n: how far the force reading may be off, N
+        (before a tare an FR3's reading carries its rest offset, up to UNTARED_FORCE_BIAS_N).
     """
 
     t: float
@@ -232,6 +236,7 @@ class SafetyInputs:
     estop: bool = False
     values_finite: bool = True
     robot_mode: str = ROBOT_MODE_OK
+    force_uncertainty_n: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -494,8 +499,11 @@ class SafetySupervisor:
 
     def _should_lift(self, inputs: SafetyInputs, target: ControlTarget, reasons: list[SafetyReason]) -> bool:
         """The probe presses while nothing regulates the force and nothing has stopped the arm (idle,
-        or just reset): lift it off. After a stop the arm stays still until a reset."""
-        if inputs.force_n <= self.cfg.force_release_n or target.mode != "stop":
+        or just reset): lift it off. After a stop the arm stays still until a reset. A reading that may
+        be off (``force_uncertainty_n``: an untared FR3 in the air reads ≈ 2 N) presses only above the
+        release threshold plus that: lifting on the offset alone would be a reaction to no fault."""
+        limit = self.cfg.force_release_n + inputs.force_uncertainty_n
+        if inputs.force_n <= limit or target.mode != "stop":
             return False
         if reasons or self._latched:
             return False

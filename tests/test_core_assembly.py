@@ -263,12 +263,13 @@ def _in_the_air(core: BackendCore, standoff_m: float, wrench_z_n: float | None =
     return t
 
 
-def test_an_approach_from_the_air_tares_before_it_judges_contact(core):
+@pytest.mark.parametrize("standoff_m", [0.02, 0.004])
+def test_an_approach_from_the_air_tares_before_it_judges_contact(core, standoff_m: float):
     """The untared reading of this arm in the air is above the 1 N contact threshold: with the cameras
-    seeing the tip 20 mm above the skin the approach tares first and descends, instead of taking the
-    offset for contact (and regulating the force on it)."""
+    seeing the tip above the skin the approach tares first and descends, instead of taking the offset
+    for contact (and regulating the force on it)."""
     threshold = core.cfg.control.contact_threshold_n
-    t = _in_the_air(core, 0.02, wrench_z_n=threshold + 0.2)
+    t = _in_the_air(core, standoff_m, wrench_z_n=threshold + 0.2)
     reply = cmd(core, "approach", t)
     assert reply.accepted and reply.state == "approach", reply
     assert core.tare_wrench_p[2] == pytest.approx(threshold + 0.2)
@@ -296,3 +297,17 @@ def test_a_light_touch_seen_by_the_cameras_is_not_tared_away(core):
     reply = cmd(core, "approach", t)
     assert reply.accepted and reply.state == "contact", reply
     assert not core.tare_wrench_p.any()
+
+
+@pytest.mark.parametrize(("standoff_m", "lifts"), [(0.004, False), (-0.0015, True)])
+def test_an_untared_rest_reading_in_the_air_is_no_press_but_a_touch_the_cameras_see_is(
+    core, standoff_m: float, lifts: bool
+):
+    """Idle, untared, 2.5 N: 4 mm above the skin that is the arm's rest offset (no lift-off, no
+    reaction); on the skin it is a probe that presses (lifted off)."""
+    t = _in_the_air(core, standoff_m, wrench_z_n=core.cfg.safety.force_release_n + 0.5)
+    core.on_robot_state(dataclasses.replace(core._robot, stamp_s=t + 0.001), t + 0.001)
+    out = core.control_step(t + 0.001)
+    assert core.workflow.state == "idle"
+    assert bool(np.abs(out.dq).max() > 0.0) == lifts
+    assert [r["code"] for r in core.status(t + 0.001).safety] == (["pressing"] if lifts else [])

@@ -65,6 +65,7 @@ class Rig:
         tilt_target: float = math.nan,
         finite: bool = True,
         proposal: Callable[[ControlOutput], ControlOutput] | None = None,
+        uncertainty: float = 0.0,
     ) -> SafetyDecision:
         t = self.i * DT
         s = self.plant.state()
@@ -81,6 +82,7 @@ class Rig:
             alive=dict(ALIVE if alive is None else alive),
             estop=estop,
             values_finite=finite,
+            force_uncertainty_n=uncertainty,
         )
         d = self.sup.check(inputs, out, self.target)
         self.plant.step(d.dq, DT)
@@ -400,6 +402,20 @@ def test_a_probe_that_presses_while_idle_is_lifted_off(model: RobotModel) -> Non
     rest = rig.run(round(1.5 * CFG.retract_distance_m / CFG.retract_speed_mps / DT))
     assert rest[-1].action == "none" and not rest[-1].reasons and not rest[-1].latched
     assert rig.plant.true_force_n(rig.model.fk(rig.plant.q)) == 0.0
+
+
+def test_an_untared_rest_reading_is_not_taken_for_pressing_while_idle(model: RobotModel) -> None:
+    """Before a tare an FR3 in the air reads about 2 N: no lift on that (a reaction to no fault), but
+    a reading beyond the release threshold plus the rest offset is still a probe that presses."""
+    from backend.safety import UNTARED_FORCE_BIAS_N
+
+    rig = Rig(model, target=ControlTarget("stop"))
+    quiet = rig.step(force=CFG.force_release_n + 0.5, uncertainty=UNTARED_FORCE_BIAS_N)
+    assert quiet.action == "none" and not quiet.reasons
+    assert rig.step(force=CFG.force_release_n + 0.5).action == "retract", "the same reading once tared"
+    rig = Rig(model, target=ControlTarget("stop"))
+    d = rig.step(force=CFG.force_release_n + UNTARED_FORCE_BIAS_N + 0.5, uncertainty=UNTARED_FORCE_BIAS_N)
+    assert d.action == "retract" and d.reasons[0].code == "pressing"
 
 
 def test_a_force_reading_that_does_not_fall_while_lifting_stops_the_arm(model: RobotModel) -> None:
