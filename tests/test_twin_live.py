@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -18,6 +19,7 @@ import pytest
 
 from bus import keys
 from bus import messages as m
+from bus.lifecycle import COMPUTE_RT_PRIORITY
 from bus.session import Bus, open_session
 from tests.conftest import poll_until
 
@@ -161,6 +163,13 @@ def test_devices_split_over_processes_share_one_world(bus_endpoint: str) -> None
             text=True,
         )
         assert camera.stdout.readline().startswith("ready: twin scenario=flat devices=camera-left")
+        # the devices stand for their own silicon: the robot at its real-time priority, a camera-only
+        # process at the lowest one (where this machine grants real-time scheduling at all)
+        if os.sched_getscheduler(robot.pid) == os.SCHED_FIFO:
+            assert os.sched_getscheduler(camera.pid) == os.SCHED_FIFO
+            assert os.sched_getparam(camera.pid).sched_priority == COMPUTE_RT_PRIORITY
+        else:
+            assert os.sched_getscheduler(camera.pid) == os.SCHED_OTHER
         frames: list[m.RgbdFrame] = []
         with open_session(bus_endpoint) as session:
             bus = Bus(session)

@@ -49,7 +49,7 @@ import numpy as np
 from bus import keys
 from bus.calibration import CalibrationError, load_calibration
 from bus.credentials import CredentialsError
-from bus.lifecycle import announce_ready, compute_priority, request_realtime
+from bus.lifecycle import COMPUTE_RT_PRIORITY, announce_ready, compute_priority, request_realtime
 from bus.messages import JointVelocityCommand, MessageError, RobotState, decode
 from bus.session import DEFAULT_HUB, HUB_ENV, Bus, BusConfigError, hub_endpoint, open_session
 from drivers.robot.kinematics import ProbeArm
@@ -154,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=ROBOT_RT_PRIORITY,
         help="SCHED_FIFO priority of the robot's physics loop (1-99; 0 = normal scheduling): the twin "
-        "stands in for the arm's own controller, which a loaded workstation cannot starve",
+        "stands in for the arm's own controller, which a loaded workstation cannot starve; a process "
+        "serving only cameras or the scanner runs at the lowest real-time priority unless this is 0",
     )
     p.add_argument(
         "--duration",
@@ -422,10 +423,15 @@ def main(argv: list[str] | None = None) -> int:
     # the 1 kHz physics thread must get the interpreter back within a fraction of its period while the
     # render thread works (the default hand-over interval is 5 ms)
     sys.setswitchinterval(2e-4)
-    # only the robot: real-time cameras and probe as well would leave the machine no time outside the
-    # real-time class, and the kernel's throttling of that class then stalls the 1 kHz loops themselves
-    if args.rt_priority and "robot" in kinds:  # zenoh's threads (the commands' path) inherit it
+    # zenoh's threads (the commands' path, the frames' way out) inherit what the main thread gets here
+    if args.rt_priority and "robot" in kinds:
         request_realtime(args.rt_priority, "the twin's robot and its bus threads")
+    elif args.rt_priority:
+        # the cameras and the scanner this process stands for run on their own silicon: at the lowest
+        # real-time priority (below the 1 kHz loops) a browser or a build on the workstation cannot
+        # starve them (at normal priority, with a browser on this 2-core machine, they delivered 15 of
+        # 30 Hz and 16 of 25 Hz with 0.3 s gaps; at this priority 30 and 25 Hz, about 0.45 of a core)
+        request_realtime(COMPUTE_RT_PRIORITY, "the twin's devices and their bus threads")
     try:
         with open_session(args.bus) as session:
             bus = Bus(session)
