@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from backend.perception import synthetic as syn
+from bus import d405
 
 BASE = syn.pose(syn.axis_rotation("x", 0.4) @ syn.axis_rotation("z", 0.7), (0.5, -0.1, 0.1))
 
 
 def test_d405_intrinsics_and_min_z() -> None:
-    K = syn.d405_intrinsics(848, 480)
+    K = d405.intrinsics(848, 480)
     assert K[0, 0] == pytest.approx(424 / math.tan(math.radians(43.5)))
     assert K[0, 2] == pytest.approx(423.5) and K[1, 2] == pytest.approx(239.5)
     assert syn.d405_min_z_m(848) == 0.07 and syn.d405_min_z_m(1280) == 0.1

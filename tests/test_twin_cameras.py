@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 
+from bus.d405 import BASELINE_M as D405_BASELINE_M
+from bus.d405 import HFOV_DEG as D405_HFOV_DEG
+from bus.d405 import RESOLUTIONS as D405_MODES
 from drivers.twin import Twin, load_scenario
 from drivers.twin.camera import (
-    D405_BASELINE_M,
-    D405_HFOV_DEG,
-    D405_MODES,
     LABEL_HOUSING,
     LABEL_NONE,
     LABEL_SKIN,

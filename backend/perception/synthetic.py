@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from bus import d405
 from bus.calibration import Calibration, load_calibration
 from bus.messages import RgbdFrame
 
@@ -34,20 +35,12 @@ SKIN, HOUSING, BACKGROUND = 1, 2, 3  # material ids of a rendered pixel (0 = not
 SKIN_RGB = (214.0, 160.0, 128.0)
 HOUSING_RGB = (224.0, 226.0, 230.0)
 BACKGROUND_RGB = (56.0, 66.0, 84.0)
-D405_HFOV_RAD = math.radians(87.0)
-#: D405 min-Z per depth mode width (pixels → metres).
-D405_MIN_Z_M = {1280: 0.100, 848: 0.070, 640: 0.055, 480: 0.045, 424: 0.040}
-
-
-def d405_intrinsics(width: int, height: int) -> np.ndarray:
-    """(3, 3) pinhole K of a D405 depth stream of ``width`` × ``height`` pixels (87° horizontal FOV)."""
-    f = 0.5 * width / math.tan(0.5 * D405_HFOV_RAD)
-    return np.array([[f, 0.0, 0.5 * (width - 1)], [0.0, f, 0.5 * (height - 1)], [0.0, 0.0, 1.0]])
 
 
 def d405_min_z_m(width: int) -> float:
-    """D405 min-Z (m) of a depth mode ``width`` pixels wide: the measured table, else 0.07 m · width / 848."""
-    return D405_MIN_Z_M.get(width, 0.07 * width / 848)
+    """D405 min-Z (m) of a depth mode ``width`` pixels wide: the datasheet's, else 0.07 m · width / 848."""
+    known = {r.width: r.min_z_m for r in d405.RESOLUTIONS.values()}
+    return known.get(width, 0.07 * width / 848)
 
 
 def axis_rotation(axis: str, angle: float) -> np.ndarray:
@@ -325,7 +318,7 @@ class View:
 
 def render_view(scene: Scene, camera_id: str, width: int = 848, height: int = 480) -> View:
     """Ray-cast the clean view of camera ``left``/``right`` at ``width`` × ``height`` (D405 intrinsics)."""
-    K = d405_intrinsics(width, height)
+    K = d405.intrinsics(width, height)
     T = scene.T_b_c(camera_id)
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     d_c = np.stack([(u.ravel() - K[0, 2]) / K[0, 0], (v.ravel() - K[1, 2]) / K[1, 1], np.ones(u.size)])
@@ -439,7 +432,7 @@ def sample_patch(
     Rays are drawn at random sub-pixel positions of a ``width`` × ``height`` D405 image inside the
     bounding box of the patch's projection.
     """
-    K = d405_intrinsics(width, height)
+    K = d405.intrinsics(width, height)
     tip, n = scene.tip_b, scene.true_normal_b
     e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)

@@ -1,8 +1,6 @@
-"""The Intel RealSense D405 depth modes and their minimum depth (min-Z).
-
-A mode is ``WIDTHxHEIGHT@FPS`` of the depth stream; the colour stream uses the same mode (on the D405
-colour comes from the depth imager, already registered to depth). Below min-Z the stereo matcher has
-no valid disparity, so depth closer than that is not a measurement. The ideal range is 7–50 cm.
+"""D405 stream modes ``WIDTHxHEIGHT@FPS`` as the driver accepts them, checked against the datasheet
+table in :mod:`bus.d405` (resolutions, their min-Z and frame rates). The colour stream uses the same
+mode (on the D405 colour comes from the depth imager, already registered to depth).
 """
 
 from __future__ import annotations
@@ -10,34 +8,25 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
+from bus import d405
 from drivers.base import DriverConfigError
 
-#: min-Z in metres per depth resolution (width, height).
-MIN_Z_M: dict[tuple[int, int], float] = {
-    (1280, 720): 0.100,
-    (848, 480): 0.070,
-    (640, 360): 0.055,
-    (480, 270): 0.045,
-    (424, 240): 0.040,
-}
-#: Frame rates the D405 offers; not every rate exists at every resolution (the SDK has the last word).
-FPS: tuple[int, ...] = (5, 15, 30, 60, 90)
+#: Frame rates the D405 offers at some resolution (each resolution's own are in bus.d405).
+FPS: tuple[int, ...] = tuple(sorted({f for r in d405.RESOLUTIONS.values() for f in r.fps}))
 
 _MODE_RE = re.compile(r"^(\d+)x(\d+)@(\d+)$")
 
 
 def _resolutions() -> str:
-    return ", ".join(f"{w}x{h}" for w, h in MIN_Z_M)
+    return ", ".join(d405.RESOLUTIONS)
 
 
 def min_z_m(width: int, height: int) -> float:
     """min-Z (m) of a D405 depth resolution; the error lists the D405 resolutions."""
     try:
-        return MIN_Z_M[(width, height)]
-    except KeyError:
-        raise DriverConfigError(
-            f"{width}x{height} is not a D405 depth resolution; valid: {_resolutions()}"
-        ) from None
+        return d405.resolution(width, height).min_z_m
+    except ValueError as exc:
+        raise DriverConfigError(str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -50,9 +39,11 @@ class D405Mode:
 
     def __post_init__(self) -> None:
         min_z_m(self.width, self.height)
-        if self.fps not in FPS:
+        rates = d405.resolution(self.width, self.height).fps
+        if self.fps not in rates:
             raise DriverConfigError(
-                f"{self.fps} fps is not a D405 frame rate; valid: {', '.join(map(str, FPS))}"
+                f"{self.fps} fps is not a D405 frame rate at {self.width}x{self.height}; valid: "
+                f"{', '.join(map(str, rates))}"
             )
 
     @property

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from bus.d405 import BASELINE_M, DEPTH_SCALE_M, Resolution, intrinsics
 from bus.messages import RgbdFrame
 from drivers.twin import kernels
 from drivers.twin.kernels import LABEL_HOUSING as LABEL_HOUSING  # what a pixel shows, LABEL_*
@@ -33,43 +34,12 @@ from drivers.twin.kernels import LABEL_NONE as LABEL_NONE
 from drivers.twin.kernels import LABEL_SKIN as LABEL_SKIN
 from drivers.twin.kernels import LABEL_TABLE as LABEL_TABLE
 
-if TYPE_CHECKING:  # the scenario module imports the mode table from here
+if TYPE_CHECKING:
     from drivers.twin.board import TableBoard
     from drivers.twin.body import SceneGeometry
     from drivers.twin.scenario import Cameras
 
-DEPTH_SCALE_M = 1e-4
-D405_HFOV_DEG = 87.0
-D405_BASELINE_M = 0.018  # the stereo baseline B of the D405 (datasheet)
 DIMPLE_MIN_COS = 0.1  # a grazing ray's depth change is divided by at least this (−n·D)
-
-
-@dataclass(frozen=True)
-class D405Mode:
-    """A D405 depth mode: resolution (px), the minimum depth it measures (m) and its frame rates."""
-
-    width: int
-    height: int
-    min_z_m: float
-    fps: tuple[float, ...]
-
-
-_FAST = (5.0, 15.0, 30.0, 60.0, 90.0)
-D405_MODES: dict[str, D405Mode] = {
-    "1280x720": D405Mode(1280, 720, 0.100, (5.0, 15.0, 30.0)),
-    "848x480": D405Mode(848, 480, 0.070, _FAST),
-    "640x360": D405Mode(640, 360, 0.055, _FAST),
-    "480x270": D405Mode(480, 270, 0.045, _FAST),
-    "424x240": D405Mode(424, 240, 0.040, _FAST),
-}
-
-
-def d405_intrinsics(mode: D405Mode, principal_offset_px: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
-    """(3, 3) pinhole K of a D405 depth stream: square pixels, 87° horizontal field of view."""
-    f = (mode.width / 2.0) / math.tan(math.radians(D405_HFOV_DEG) / 2.0)
-    cx = (mode.width - 1) / 2.0 + principal_offset_px[0]
-    cy = (mode.height - 1) / 2.0 + principal_offset_px[1]
-    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
@@ -134,7 +104,7 @@ class D405:
     def __init__(
         self,
         camera_id: str,
-        mode: D405Mode,
+        mode: Resolution,
         T_p_c: np.ndarray,
         cfg: Cameras,
         housing: Housing,
@@ -151,7 +121,7 @@ class D405:
         self._index = index
         rng = np.random.default_rng(np.random.SeedSequence([seed, 300, index]))
         offset = tuple(float(x) for x in rng.uniform(-0.01, 0.01, 2) * np.array([mode.width, mode.height]))
-        self.K = d405_intrinsics(mode, offset)
+        self.K = intrinsics(mode.width, mode.height, offset)
         W, H = mode.width, mode.height
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         u = (np.arange(W) - cx) / fx
@@ -172,7 +142,7 @@ class D405:
         self._hole_threshold, self._gel_thresholds = self._calibrate_holes(rng)
         self._no_holes = np.empty(0, dtype=np.float32)
         #: σ_z / z² (1/m) of the stereo relation with this mode's focal length
-        self.noise_gain = np.float32(cfg.subpixel_noise_px / (self.K[0, 0] * D405_BASELINE_M))
+        self.noise_gain = np.float32(cfg.subpixel_noise_px / (self.K[0, 0] * BASELINE_M))
         self._bank = self._correlated_bank(seed, index) if cfg.noise_correlation_px > 0 else None
         e = cfg.depth_scale_error_fraction
         scale_rng = np.random.default_rng(np.random.SeedSequence([seed, 303, index]))

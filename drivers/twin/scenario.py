@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivers.twin.camera import D405_MODES
+from bus.d405 import RESOLUTIONS
 from drivers.twin.errors import ScenarioError
 from drivers.twin.profiles import DEFAULT_PROFILE, PROFILES, read_profile
 
@@ -430,7 +430,7 @@ class Cameras:
 
     def __post_init__(self) -> None:
         _require(
-            self.mode in D405_MODES, "cameras.mode", self.mode, f"choose a D405 mode: {list(D405_MODES)}"
+            self.mode in RESOLUTIONS, "cameras.mode", self.mode, f"choose a D405 mode: {list(RESOLUTIONS)}"
         )
         _require(
             0.0 <= self.subpixel_noise_px <= 1.0,
@@ -674,7 +674,7 @@ class Scenario:
     def __post_init__(self) -> None:
         _require(0 <= self.seed < 2**63, "seed", self.seed, "must be an integer in [0, 2^63)")
         _require(self.profile in PROFILES, "profile", self.profile, f"choose one of {list(PROFILES)}")
-        fps = D405_MODES[self.cameras.mode].fps
+        fps = RESOLUTIONS[self.cameras.mode].fps
         _require(
             self.rates.camera_hz in fps,
             "rates.camera_hz",

@@ -24,12 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus.calibration import Calibration, CalibrationError, load_calibration
+from bus.d405 import RESOLUTIONS
 from bus.messages import BmodeFrame, RgbdFrame, RobotState, Truth
 from drivers.twin import geometry as g
 from drivers.twin import kernels
 from drivers.twin.board import TableBoard
 from drivers.twin.body import Patient
-from drivers.twin.camera import D405, D405_MODES, Housing, SkinTexture
+from drivers.twin.camera import D405, Housing, SkinTexture
 from drivers.twin.contact import NO_CONTACT, ContactModel, ContactState, face_half_length, face_points
 from drivers.twin.errors import BmodeUnavailableError, ScenarioError
 from drivers.twin.imprint import FaceImprint
@@ -141,7 +142,7 @@ class Twin:
         if self._cameras is None:
             sc = self.scenario
             texture = SkinTexture(self.patient.half_extent, sc.cameras.skin_texture, sc.seed)
-            mode = D405_MODES[sc.cameras.mode]
+            mode = RESOLUTIONS[sc.cameras.mode]
             self._cameras = {
                 cid: D405(cid, mode, self.T_p_c_true[cid], sc.cameras, self._housing, texture, sc.seed, i)
                 for i, cid in enumerate(CAMERA_IDS)
