@@ -70,6 +70,7 @@ RECOVERED_FRACTION = 0.9  # ... until it is back above this fraction (no flappin
 TARE_STATES = 50  # robot states averaged for the force tare (50 ms at 1 kHz)
 TARE_CLEARANCE_M = 0.002  # the cameras see the tip at least this far above the skin: it is in the air
 TARE_SURFACE_MAX_AGE_S = 0.2  # ... judged on a fitted surface no older than this (breathing moves the skin)
+APPROACH_AGAIN = "wait for the cameras' view and approach again"
 TOUCH_CLEARANCE_M = 0.001  # the cameras see the tip this close to the skin (or in it): it touches
 TILT_MAX_GAP_S = 0.1  # a B-mode frame further than this from every control step has no known tilt
 TURN_RATE_HALF_S = 0.01  # the probe's angular velocity at an exposure: poses this far before and after
@@ -364,10 +365,17 @@ class BackendCore:
         and return the observation with the tared force, and True. A reading above the contact
         threshold by more than that bias with the tip in the air is something pressing on the probe
         (a hand, a cable) or a broken estimate: refused (:class:`Refused`, naming both figures).
-        Without such a surface, or with the tip near the skin (a light touch must not be absorbed),
-        nothing is tared here (False): the approach tares once it has started (see :meth:`command`).
+        With the tip near the skin (a light touch must not be absorbed) nothing is tared here (False):
+        the approach tares once it has started (see :meth:`command`). Without such a surface a reading
+        the rest offset could explain is neither contact nor free space: refused (wait for the cameras).
         """
         clearance = self._tip_clearance_m(obs)
+        if clearance is None and self._ambiguous_contact(obs.force_n):
+            raise Refused(
+                f"the force reads {obs.force_n:.1f} N, within the arm's rest offset of the "
+                f"{self.workflow.contact_force_n:.1f} N contact threshold, and no surface fitted in the last "
+                f"{TARE_SURFACE_MAX_AGE_S:.1f} s shows whether the probe touches the skin: " + APPROACH_AGAIN
+            )
         if clearance is None or clearance < TARE_CLEARANCE_M or not self._wrenches:
             return obs, False
         raw_n = float(np.mean([w[2] for w in self._wrenches]))
@@ -380,6 +388,12 @@ class BackendCore:
             )
         self._tare_now(now_s)
         return self._observe(now_s), True
+
+    def _ambiguous_contact(self, force_n: float) -> bool:
+        """A reading the workflow would take for contact that the rest offset of an untared (or
+        re-posed) FR3 could explain: at or above the contact threshold by less than UNTARED_FORCE_BIAS_N."""
+        threshold = self.workflow.contact_force_n
+        return threshold <= force_n < threshold + UNTARED_FORCE_BIAS_N
 
     def _tip_clearance_m(self, obs: Observation) -> float | None:
         """Height (m) of the probe tip above the newest fitted surface along its local normal, or None

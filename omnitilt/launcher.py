@@ -128,7 +128,13 @@ def real_time_cpus(names: tuple[str, ...], n_cpus: int | None = None) -> dict[st
     virtual machine an inter-processor interrupt and a cold cache). Measured with the whole system up on
     a 2-core machine (`omnitilt bench system`): pinned, the robot twin used 0.39 of a core instead of
     0.72 and the backend 0.65 instead of 0.84, and the cameras and B-mode that starved at 6-8 Hz ran at
-    their 30 and 25 Hz."""
+    their 30 and 25 Hz.
+
+    The twin's camera and scanner processes, real-time as well (drivers/twin/live.py), go on the twin
+    robot's CPU (:func:`sim_children`): the backend's CPU carries ≈ 0.7–0.8 of a core of real-time
+    work by itself, and a CPU that real-time work fills for about a second makes the kernel run the
+    normal tasks waiting on it for up to 50 ms ahead of every real-time one (the backend's loop
+    among them)."""
     n = os.cpu_count() if n_cpus is None else n_cpus
     if not n or n < len(names):
         return {}
@@ -385,6 +391,8 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
     for kv in args.set:
         scene += ["--set", kv]
     pinned = real_time_cpus(("twin-robot", "backend")) if args.pin_realtime else {}
+    if "twin-robot" in pinned:  # the twin's other (real-time) devices beside the arm, off the backend's CPU
+        pinned["twin-cameras"] = pinned["twin-ultrasound"] = pinned["twin-robot"]
     children = [
         ChildSpec(
             name,

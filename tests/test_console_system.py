@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from backend.core import APPROACH_AGAIN
 from bus import keys
 from bus.credentials import CREDENTIALS_ENV, run_dir
 from bus.messages import Command
@@ -241,7 +242,26 @@ def entered(seen: dict[str, list], state: str) -> bool:
 LOAD_STOPS_TOLERATED = 4
 
 
-def reach_contact(operator, bus: Bus, why, stops: list[str]) -> None:
+def approach(operator, audit: Path, why) -> None:
+    """Click Approach until the backend answers with anything but "wait for the cameras' view and
+    approach again" (a force reading the arm's rest offset could explain, with no fresh view of the
+    skin on this loaded machine)."""
+    for _ in range(20):
+        n = sum(e["command"] == "approach" for e in audit_entries(audit))
+        operator.get_by_role("button", name="Approach the skin").click()
+        wait_until(
+            lambda n=n: sum(e["command"] == "approach" for e in audit_entries(audit)) > n,
+            30,
+            "the reply",
+            why,
+        )
+        reply = [e for e in audit_entries(audit) if e["command"] == "approach"][-1]["reply"]
+        if APPROACH_AGAIN not in str(reply.get("reason", "")):
+            return
+        operator.wait_for_timeout(500)
+
+
+def reach_contact(operator, bus: Bus, audit: Path, why, stops: list[str]) -> None:
     """Sign-in done: reset if stopped, enable, approach, until the backend is in contact; a safety stop
     on the way (state fault) is noted in ``stops`` and the operator tries again."""
     for _ in range(LOAD_STOPS_TOLERATED + 1):
@@ -250,7 +270,7 @@ def reach_contact(operator, bus: Bus, why, stops: list[str]) -> None:
             wait_until(lambda: backend_state(bus) == "idle", 30, "idle after the reset", why)
         operator.get_by_role("button", name="Enable").click()
         operator.locator("[data-testid=reply]", has_text="enable: accepted").last.wait_for()
-        operator.get_by_role("button", name="Approach the skin").click()
+        approach(operator, audit, why)
         wait_until(lambda: backend_state(bus) in ("contact", "fault"), 60, "contact", why)
         if backend_state(bus) == "contact":
             return
@@ -265,7 +285,7 @@ def test_operator_sweeps_and_locks_the_expert_angle(system, page, artifacts_dir)
     sign_in_and_take_control(operator, OPERATOR)
     why = explain(bus, audit)
     stops: list[str] = []
-    reach_contact(operator, bus, why, stops)
+    reach_contact(operator, bus, audit, why, stops)
     field(operator, "Range (°)").fill("4")
     field(operator, "Step (°)").fill("1")
 
@@ -278,7 +298,7 @@ def test_operator_sweeps_and_locks_the_expert_angle(system, page, artifacts_dir)
         if backend_state(bus) == "fault" and len(stops) < LOAD_STOPS_TOLERATED:
             stops.append(why())
             print(f"safety stop before the sweep (load): {stops[-1]}")
-            reach_contact(operator, bus, why, stops)
+            reach_contact(operator, bus, audit, why, stops)
         n = len(sweeps())
         operator.get_by_role("button", name="Start sweep").click()
         wait_until(lambda: len(sweeps()) > n, 30, "the start_sweep reply", why)
@@ -307,7 +327,7 @@ def test_commands_crafted_by_an_observer_are_refused(system, page) -> None:
     console, url, bus, audit, _ = system
     operator = page
     if backend_state(bus) not in ("recover", "track", "contact"):  # a load-caused stop since the last test
-        reach_contact(operator, bus, explain(bus, audit), [])
+        reach_contact(operator, bus, audit, explain(bus, audit), [])
     before = backend_state(bus)
     assert before in ("recover", "track", "contact"), before
     sweeps_before = [e for e in audit_entries(audit) if e["command"] == "start_sweep"]

@@ -311,3 +311,26 @@ def test_an_untared_rest_reading_in_the_air_is_no_press_but_a_touch_the_cameras_
     assert core.workflow.state == "idle"
     assert bool(np.abs(out.dq).max() > 0.0) == lifts
     assert [r["code"] for r in core.status(t + 0.001).safety] == (["pressing"] if lifts else [])
+
+
+@pytest.mark.parametrize(
+    ("above_threshold_n", "state"), [(0.5, "idle"), (-0.8, "approach"), (5.0, "contact")]
+)
+def test_an_approach_without_a_view_of_the_skin_refuses_a_reading_the_rest_offset_explains(
+    core, above_threshold_n: float, state: str
+):
+    """No fitted surface: 0.5 N above the contact threshold could be a light touch or the arm's rest
+    offset, so the approach asks to be sent again once the cameras see; below it is free space
+    (descend), beyond the rest offset it is contact."""
+    from backend.core import APPROACH_AGAIN
+
+    twin = Twin(load_scenario("flat", ["seed=1"]))
+    force = core.cfg.control.contact_threshold_n + above_threshold_n
+    for k in range(5):
+        t = 1.0 + 0.001 * k
+        wrench = np.array([0.0, 0.0, force, 0.0, 0.0, 0.0])
+        core.on_robot_state(dataclasses.replace(twin.robot_state(), stamp_s=t, wrench_p=wrench), t)
+    assert cmd(core, "enable", t).accepted
+    reply = cmd(core, "approach", t)
+    assert reply.state == state, reply
+    assert (APPROACH_AGAIN in reply.reason) == (state == "idle"), reply.reason

@@ -29,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from backend.core import APPROACH_AGAIN
+
 TARGETS = {
     "camera_fraction": 0.95,
     "robot_fraction": 0.95,
@@ -72,15 +74,20 @@ def _command(system: Any, name: str, tries: int = 3, **args: Any) -> Any:
     return system.command(name, **args)
 
 
+def _retry(reason: str) -> bool:
+    """A refusal that asks to be asked again (a driver not yet connected, no fresh camera view)."""
+    return "not connected" in reason or APPROACH_AGAIN in reason
+
+
 def bring_to_tracking(system: Any, tilt_deg: float, timeout_s: float = 60.0) -> list[str]:
     """Enable, approach, wait for contact, lock the tilt: the probe tracks it. Returns what was said."""
     said = []
     deadline = time.monotonic() + timeout_s
     for name in ("enable", "approach"):
         r = _command(system, name)
-        while not r.accepted and "not connected" in r.reason and time.monotonic() < deadline:
-            time.sleep(0.5)  # a driver's liveliness can reach the backend after the launcher's ready line
-            r = _command(system, name)
+        while not r.accepted and _retry(r.reason) and time.monotonic() < deadline:
+            time.sleep(0.5)  # a driver's liveliness can reach the backend after the launcher's ready line,
+            r = _command(system, name)  # and the cameras' first views after the arm's state
         ok = r.accepted or (name == "enable" and "already enabled" in r.reason)
         said.append(f"{name}: {'accepted' if r.accepted else 'refused: ' + r.reason}")
         if not ok:
