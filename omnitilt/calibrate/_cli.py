@@ -133,6 +133,30 @@ class Log:
             print(f"[sim {sim_t:6.2f} s | wall {self.wall_s:6.1f} s] {text}", flush=True)
 
 
+@dataclass(frozen=True)
+class Run:
+    """What every procedure starts from: its options, log, board, base calibration and bench."""
+
+    args: argparse.Namespace
+    log: Log
+    spec: BoardSpec
+    base: Calibration
+    bench: Any
+
+
+def open_run(procedure: str, doc: str, views: int, argv: Sequence[str]) -> Run | None:
+    """Parse ``argv`` for ``procedure`` (its help from the first line of ``doc``, ``views`` poses by
+    default) and set up its bench; None when the bench cannot run (said on stderr)."""
+    args = parse(parser(procedure, doc.splitlines()[0], views), argv)
+    spec = BoardSpec()
+    try:
+        base = base_calibration(args)
+        return Run(args, Log(args.quiet), spec, base, bench(args, spec, base))
+    except CalibrationRefused as exc:
+        print(f"omnitilt calibrate {procedure}: {exc}", file=sys.stderr)
+        return None
+
+
 def result_document(
     base: Calibration, procedure: str, updates: dict[str, np.ndarray], provenance: dict[str, Any]
 ) -> dict[str, Any]:

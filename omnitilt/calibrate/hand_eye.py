@@ -14,12 +14,10 @@ T_p_cl = T_f_p⁻¹ · T_f_cl with the base calibration's T_f_p; T_f_p and T_cl_
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 
 from omnitilt.calibrate import _cli, _poses, _se3, _solve
-from omnitilt.calibrate._board import BoardDetector, BoardSpec, ViewRules
+from omnitilt.calibrate._board import BoardDetector, ViewRules
 from omnitilt.calibrate._collect import collect_board_views
 from omnitilt.calibrate._twin import error
 
@@ -36,16 +34,10 @@ SPLITS = 3
 
 
 def main(argv: list[str]) -> int:
-    p = _cli.parser("hand-eye", __doc__.splitlines()[0], VIEWS)
-    args = _cli.parse(p, argv)
-    log = _cli.Log(args.quiet)
-    spec = BoardSpec()
-    try:
-        base = _cli.base_calibration(args)
-        bench = _cli.bench(args, spec, base)
-    except _cli.CalibrationRefused as exc:
-        print(f"omnitilt calibrate hand-eye: {exc}", file=sys.stderr)
+    run = _cli.open_run("hand-eye", __doc__, VIEWS, argv)
+    if run is None:
         return 2
+    args, log, spec, base, bench = run.args, run.log, run.spec, run.base, run.bench
     bench.show_board(True)
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, 701]))
     poses = _poses.board_poses(bench.board_centre_b, args.views, rng, _poses.BoardPoseRanges())

@@ -13,12 +13,10 @@ and T_p_cl re-expressed so that the cameras stay where they are on the flange.
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 
 from omnitilt.calibrate import _cli, _poses, _se3, _solve
-from omnitilt.calibrate._board import BoardSpec, ViewRules, robot_moving
+from omnitilt.calibrate._board import ViewRules, robot_moving
 
 VIEWS = 16
 THRESHOLDS = (
@@ -32,15 +30,10 @@ SPLITS = 5
 
 
 def main(argv: list[str]) -> int:
-    p = _cli.parser("probe", __doc__.splitlines()[0], VIEWS)
-    args = _cli.parse(p, argv)
-    log = _cli.Log(args.quiet)
-    try:
-        base = _cli.base_calibration(args)
-        bench = _cli.bench(args, BoardSpec(), base)  # the board stays off the table: no images
-    except _cli.CalibrationRefused as exc:
-        print(f"omnitilt calibrate probe: {exc}", file=sys.stderr)
+    run = _cli.open_run("probe", __doc__, VIEWS, argv)  # the board stays off the table: no images
+    if run is None:
         return 2
+    args, log, base, bench = run.args, run.log, run.base, run.bench
     rules = ViewRules()
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, 702]))
     poses = _poses.pivot_poses(bench.divot_b, args.views, rng, _poses.PivotRanges())

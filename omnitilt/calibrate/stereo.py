@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from omnitilt.calibrate import _cli, _poses, _solve
-from omnitilt.calibrate._board import BoardDetector, BoardSpec, ViewRules
+from omnitilt.calibrate._board import BoardDetector, ViewRules
 from omnitilt.calibrate._collect import collect_board_views
 from omnitilt.calibrate._twin import error
 
@@ -29,16 +29,10 @@ SPLITS = 3
 
 
 def main(argv: list[str]) -> int:
-    p = _cli.parser("stereo", __doc__.splitlines()[0], VIEWS)
-    args = _cli.parse(p, argv)
-    log = _cli.Log(args.quiet)
-    spec = BoardSpec()
-    try:
-        base = _cli.base_calibration(args)
-        bench = _cli.bench(args, spec, base)
-    except _cli.CalibrationRefused as exc:
-        print(f"omnitilt calibrate stereo: {exc}", file=__import__("sys").stderr)
+    run = _cli.open_run("stereo", __doc__, VIEWS, argv)
+    if run is None:
         return 2
+    args, log, spec, base, bench = run.args, run.log, run.spec, run.base, run.bench
     bench.show_board(True)
     rng = np.random.default_rng(np.random.SeedSequence([args.seed, 700]))
     poses = _poses.board_poses(bench.board_centre_b, args.views, rng, _poses.BoardPoseRanges())
