@@ -121,7 +121,7 @@ def _metrics() -> tuple[c.Metric, ...]:
                 f"{label}/claims",
                 f"{label}: quadric fits {'better than' if curved else 'as well as'} the plane, changes less than nearest (1 yes)",
                 f"{label} claims",
-                fmt=".0f",
+                fmt=".2f",  # a yes/no per seed: its mean is the fraction of seeds
                 goals=(c.Goal("min", ">=", 1.0),),
             )
         )
