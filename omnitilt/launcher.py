@@ -130,11 +130,10 @@ def real_time_cpus(names: tuple[str, ...], n_cpus: int | None = None) -> dict[st
     0.72 and the backend 0.65 instead of 0.84, and the cameras and B-mode that starved at 6-8 Hz ran at
     their 30 and 25 Hz.
 
-    The twin's camera and scanner processes, real-time as well (drivers/twin/live.py), go on the twin
-    robot's CPU (:func:`sim_children`): the backend's CPU carries ≈ 0.7–0.8 of a core of real-time
-    work by itself, and a CPU that real-time work fills for about a second makes the kernel run the
-    normal tasks waiting on it for up to 50 ms ahead of every real-time one (the backend's loop
-    among them)."""
+    The twin's camera and scanner processes, real-time as well (drivers/twin/live.py), are not pinned:
+    put on the twin robot's CPU they filled it, and `omnitilt bench system --seconds 60 --browsers 1`
+    saw 1 and 3 holds on 50 ms gaps in the robot state where unpinned it saw none in two runs (the
+    kernel runs normal tasks that real-time work has starved on a CPU for up to 50 ms ahead of it)."""
     n = os.cpu_count() if n_cpus is None else n_cpus
     if not n or n < len(names):
         return {}
@@ -391,8 +390,6 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
     for kv in args.set:
         scene += ["--set", kv]
     pinned = real_time_cpus(("twin-robot", "backend")) if args.pin_realtime else {}
-    if "twin-robot" in pinned:  # the twin's other (real-time) devices beside the arm, off the backend's CPU
-        pinned["twin-cameras"] = pinned["twin-ultrasound"] = pinned["twin-robot"]
     children = [
         ChildSpec(
             name,

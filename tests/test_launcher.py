@@ -131,9 +131,7 @@ def test_the_real_time_processes_get_a_cpu_each_where_there_are_enough() -> None
     if (os.cpu_count() or 1) >= 2:
         assert children["twin-robot"].cpus and children["backend"].cpus
         assert children["twin-robot"].cpus != children["backend"].cpus
-    assert children["console"].cpus == ()
-    # the twin's other devices share the robot's CPU, never the backend's
-    assert children["twin-cameras"].cpus == children["twin-ultrasound"].cpus == children["twin-robot"].cpus
+    assert children["console"].cpus == () and children["twin-cameras"].cpus == ()
     assert children["console"].nice == -5 and children["backend"].nice is None  # the launcher's -10
 
 
