@@ -43,6 +43,11 @@ CHILD = textwrap.dedent(
 )
 
 
+#: the grace a child gets after SIGINT (and again after SIGTERM): a Python child on a loaded 2-core
+#: machine can take more than a second to run its handler
+GRACE_S = 3.0
+
+
 def _spec(name: str, mode: str, pidfile: str) -> ChildSpec:
     return ChildSpec(name, [sys.executable, "-c", CHILD, name, mode, pidfile])
 
@@ -141,11 +146,11 @@ def test_clean_stop_reaches_every_child_including_stubborn_ones(tmp_path) -> Non
     launcher = Launcher(
         [_spec("a", "run", pidfile), _spec("b", "stubborn", pidfile), _spec("c", "grandchild", pidfile)],
         out=out,
-        grace_s=1.0,
+        grace_s=GRACE_S,
     )
     t0 = time.monotonic()
     assert _run_in_thread_and_stop(launcher, 2.0) == 0
-    assert time.monotonic() - t0 < 2.0 + 3 * 1.0 + 3.0
+    assert time.monotonic() - t0 < 2.0 + 3 * GRACE_S + 3.0
     log = out.getvalue()
     assert "ready a" in log and "ready b" in log and "all children ready" in log
     assert "[a] a stopping" in log

@@ -154,7 +154,9 @@ def two_buses(bus_endpoint):
         pub.close()
 
 
-def _record(tmp_path, rec_session, publish, *, rgbd_every: int = 1, expect: int) -> tuple[Recorder, str]:
+def _record(
+    tmp_path, rec_session, pub: Bus, publish, *, rgbd_every: int = 1, expect: int
+) -> tuple[Recorder, str]:
     rec = Recorder(
         rec_session,
         keys.PREFIX,
@@ -164,7 +166,11 @@ def _record(tmp_path, rec_session, publish, *, rgbd_every: int = 1, expect: int)
         metadata={"config": flat_metadata(BackendConfig())},
     )
     info = rec.start("fox", scenario={"name": "flat", "profile": "bench"})
-    time.sleep(0.2)  # the subscriber reaches the publisher
+    probe = pub.session.declare_publisher(f"{keys.PREFIX}/probe")  # any key under the recorder's prefix
+    try:  # the recorder's subscription has reached the publishing session: nothing sent is lost
+        assert poll_until(lambda: probe.matching_status.matching, 10.0), "the recorder never subscribed"
+    finally:
+        probe.undeclare()
     publish()
     assert poll_until(lambda: rec.info()["messages"] >= expect, 10.0), rec.info()
     end = rec.stop()
@@ -178,6 +184,7 @@ def test_foxglove_channels_decode_beside_the_exact_bus_messages(tmp_path, two_bu
     rec, path = _record(
         tmp_path,
         rec_session,
+        pub,
         lambda: [pub.publish(k, msg, **parts) for k, msg, parts in sent],
         expect=len(sent),
     )
@@ -339,7 +346,9 @@ def test_full_rates_through_the_bus_lose_no_message(tmp_path, two_buses):
 
     rgbd = keys.CAMERA_RGBD.full(camera_id="left")
     kept = expected[rgbd] // 10  # one camera frame in 10 is kept
-    rec, path = _record(tmp_path, rec_session, publish, rgbd_every=10, expect=total - expected[rgbd] + kept)
+    rec, path = _record(
+        tmp_path, rec_session, pub, publish, rgbd_every=10, expect=total - expected[rgbd] + kept
+    )
     from omnitilt.recordings import scan
 
     counts = scan(path).topics()

@@ -45,11 +45,15 @@ def _command(bus: str, *words: str) -> subprocess.CompletedProcess[str]:
 def _recorded_types(path) -> dict[str, int]:
     from mcap.reader import make_reader
 
+    from backend.recorder import RAW_ENCODING
     from bus.messages import decode
 
     counts: dict[str, int] = {}
     with open(path, "rb") as f:
-        for _schema, _channel, message in make_reader(f).iter_messages():
+        for _schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding != RAW_ENCODING:  # a Foxglove view beside the bus message
+                counts["foxglove"] = counts.get("foxglove", 0) + 1
+                continue
             name = type(decode(message.data)).__name__
             counts[name] = counts.get(name, 0) + 1
     return counts
@@ -120,6 +124,7 @@ def test_omnitilt_sim_runs_streams_and_stops_cleanly(tmp_path) -> None:
         assert len(recordings) == 1, recordings
         counts = _recorded_types(recordings[0])
         assert counts.get("RobotState", 0) > 100 and counts.get("BmodeFrame", 0) > 5, counts
+        assert counts.get("foxglove", 0) > 5, counts  # B-mode images, clouds, frames, series
         assert (tmp_path / "runs" / "console-audit.jsonl").exists()
 
         proc.send_signal(signal.SIGINT)
