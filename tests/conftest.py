@@ -59,3 +59,16 @@ def poll_until(pred, timeout_s: float = 5.0) -> bool:
             return True
         time.sleep(0.02)
     return pred()
+
+
+@pytest.fixture(autouse=True)
+def normal_scheduling_after_each_test():
+    """Give the test process back its normal scheduling after a test that made it real-time (libfranka
+    raises the thread that drives the FR3, here franky-sim driven in-process, to SCHED_FIFO): every
+    process and zenoh thread a later test starts would inherit it and starve the rest of the machine."""
+    yield
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):  # not permitted, or no such call here
+        pass
