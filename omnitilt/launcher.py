@@ -96,11 +96,17 @@ class _Child:
 
 
 def _child_setup(nice: int, cpus: tuple[int, ...]) -> Callable[[], None]:
-    """What runs in each child between fork and exec: die with the launcher, take the niceness ``nice``
+    """What runs in each child between fork and exec: receive SIGINT and SIGTERM (unblocked, not
+    ignored, whatever the launcher's thread had), die with the launcher, take the niceness ``nice``
     and the CPU affinity ``cpus`` (every thread the child starts inherits both; what is not permitted
     stays as it is)."""
 
     def setup() -> None:
+        # the stop signals reach the child whatever the forking thread had blocked or ignored
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+        for sig, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
+            if signal.getsignal(sig) == signal.SIG_IGN:
+                signal.signal(sig, default)
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
         except OSError:

@@ -20,6 +20,8 @@ CHILD = textwrap.dedent(
     """
     import os, signal, sys, time
     name, mode = sys.argv[1], sys.argv[2]
+    print(f"{name} starts with SIGINT {signal.getsignal(signal.SIGINT)}, blocked "
+          f"{sorted(signal.pthread_sigmask(signal.SIG_BLOCK, []))}", flush=True)
     pidfile = sys.argv[3]
     open(pidfile, "a").write(f"{os.getpid()}\\n")
     if mode == "grandchild":
