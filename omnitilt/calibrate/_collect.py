@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from omnitilt.calibrate._board import BoardDetector, BoardView, robot_moving
+from omnitilt.calibrate import _poses
+from omnitilt.calibrate._board import BoardDetector, BoardView, ViewRules, robot_moving
 
 CAMERA_IDS = ("left", "right")
 
@@ -66,3 +67,14 @@ def collect_board_views(
         if stop.views:
             out.stops.append(stop)
     return out
+
+
+def board_session(run, stream: int) -> tuple[np.random.Generator, list[np.ndarray], Collection]:
+    """Lay the board on the table, draw ``run.args.views`` poses looking at it from the seeded stream
+    (seed, ``stream``) and collect the views: (the generator, for later draws; the poses; the views).
+    ``run``: the procedure's :class:`omnitilt.calibrate._cli.Run`."""
+    bench = run.bench
+    bench.show_board(True)
+    rng = np.random.default_rng(np.random.SeedSequence([run.args.seed, stream]))
+    poses = _poses.board_poses(bench.board_centre_b, run.args.views, rng, _poses.BoardPoseRanges())
+    return rng, poses, collect_board_views(bench, BoardDetector(run.spec, ViewRules()), poses, run.log)

@@ -14,11 +14,8 @@ T_p_cl = T_f_p⁻¹ · T_f_cl with the base calibration's T_f_p; T_f_p and T_cl_
 
 from __future__ import annotations
 
-import numpy as np
-
-from omnitilt.calibrate import _cli, _poses, _se3, _solve
-from omnitilt.calibrate._board import BoardDetector, ViewRules
-from omnitilt.calibrate._collect import collect_board_views
+from omnitilt.calibrate import _cli, _se3, _solve
+from omnitilt.calibrate._collect import board_session
 from omnitilt.calibrate._twin import error
 
 VIEWS = 20
@@ -38,10 +35,7 @@ def main(argv: list[str]) -> int:
     if run is None:
         return 2
     args, log, spec, base, bench = run.args, run.log, run.spec, run.base, run.bench
-    bench.show_board(True)
-    rng = np.random.default_rng(np.random.SeedSequence([args.seed, 701]))
-    poses = _poses.board_poses(bench.board_centre_b, args.views, rng, _poses.BoardPoseRanges())
-    got = collect_board_views(bench, BoardDetector(spec, ViewRules()), poses, log)
+    rng, poses, got = board_session(run, 701)
     views = [_solve.HandEyeView(s.T_b_f, s.views.get("left"), s.views.get("right")) for s in got.stops]
     figures: dict = {"procedure": "hand-eye", "poses": len(poses), "views_used": len(views)}
     figures["rotation_spread_deg"] = (

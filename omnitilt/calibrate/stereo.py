@@ -10,11 +10,8 @@ poses. Written (when accepted): T_cl_cr; T_p_cl and T_f_p stay the base calibrat
 
 from __future__ import annotations
 
-import numpy as np
-
-from omnitilt.calibrate import _cli, _poses, _solve
-from omnitilt.calibrate._board import BoardDetector, ViewRules
-from omnitilt.calibrate._collect import collect_board_views
+from omnitilt.calibrate import _cli, _solve
+from omnitilt.calibrate._collect import board_session
 from omnitilt.calibrate._twin import error
 
 VIEWS = 12
@@ -33,10 +30,7 @@ def main(argv: list[str]) -> int:
     if run is None:
         return 2
     args, log, spec, base, bench = run.args, run.log, run.spec, run.base, run.bench
-    bench.show_board(True)
-    rng = np.random.default_rng(np.random.SeedSequence([args.seed, 700]))
-    poses = _poses.board_poses(bench.board_centre_b, args.views, rng, _poses.BoardPoseRanges())
-    got = collect_board_views(bench, BoardDetector(spec, ViewRules()), poses, log)
+    rng, poses, got = board_session(run, 700)
     stops = [s for s in got.stops if len(s.views) == 2]
     figures: dict = {"procedure": "stereo", "poses": len(poses), "views_used": len(stops)}
     if len(stops) < 2:
