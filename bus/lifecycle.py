@@ -78,6 +78,7 @@ def request_realtime(priority: int, what: str) -> int:
 
 
 COMPUTE_RT_PRIORITY = 1  # SCHED_FIFO priority of a real-time process's compute threads (the lowest)
+BACKGROUND_NICE = -20  # niceness of a background compute thread: first among the normal threads
 
 
 def compute_priority() -> None:
@@ -88,10 +89,31 @@ def compute_priority() -> None:
     threads share the loop's interpreter lock, and a normal thread that holds it can be kept off the
     cores by the rest of a loaded machine for 100 ms and more while the loop waits for the lock (a
     priority inversion the 1 kHz loop and the robot's 100 ms command watchdog cannot afford). Bounded
-    work per frame keeps them from monopolising a core; the kernel's real-time throttling backs that."""
+    work per frame keeps them from monopolising a core; see :func:`background_priority` for the work
+    that must stay out of the real-time class."""
     try:
         if os.sched_getscheduler(0) not in (os.SCHED_FIFO, os.SCHED_RR):
             return
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(COMPUTE_RT_PRIORITY))
+    except (OSError, AttributeError):  # no permission, or no such policy here
+        pass
+
+
+def background_priority() -> None:
+    """For a compute thread that must not add to the machine's real-time work (the twin's rendering,
+    which on the bench is the cameras' and the scanner's own silicon): normal scheduling at niceness
+    ``BACKGROUND_NICE``, the first of the normal threads (where permitted; else the process's).
+
+    Why: Linux keeps normal threads from starving by its fair server, which, once normal work has
+    waited about 0.95 s on a CPU that real-time threads keep busy, runs that normal work for 50 ms
+    ahead of *every* real-time thread of the CPU, the 1 kHz loops included. With the twin's rendering
+    real-time as well, the real-time work filled a CPU under a CPU hog and the robot's state stopped
+    for 50 ms (2 of 5 contacts of 30 s with ``omnitilt bench contacts --hogs 1``; none with this).
+    Shown on one CPU by a SCHED_FIFO 60 thread at 1 kHz beside a SCHED_FIFO 1 busy thread and a normal
+    busy thread: 5 gaps of 53–55 ms in 5 s, none without the normal one."""
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), BACKGROUND_NICE)
     except (OSError, AttributeError):  # no permission, or no such policy here
         pass

@@ -27,6 +27,17 @@ HAVE_BMODE = importlib.util.find_spec("drivers.twin.ultrasound") is not None
 pytestmark = pytest.mark.timeout(90)
 
 
+def thread_policies(pid: int) -> dict[int, int]:
+    """Scheduling policy of each thread of process ``pid`` (thread id -> os.SCHED_*)."""
+    policies = {}
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            policies[int(tid)] = os.sched_getscheduler(int(tid))
+        except OSError:  # the thread ended meanwhile
+            pass
+    return policies
+
+
 def test_live_process_serves_every_stream(bus_endpoint: str) -> None:
     devices = "camera,robot,ultrasound" if HAVE_BMODE else "camera,robot"
     proc = subprocess.Popen(
@@ -164,18 +175,21 @@ def test_devices_split_over_processes_share_one_world(bus_endpoint: str) -> None
         )
         assert camera.stdout.readline().startswith("ready: twin scenario=flat devices=camera-left")
         # the devices stand for their own silicon: the robot at its real-time priority, a camera-only
-        # process at the lowest one (where this machine grants real-time scheduling at all)
-        if os.sched_getscheduler(robot.pid) == os.SCHED_FIFO:
-            assert os.sched_getscheduler(camera.pid) == os.SCHED_FIFO
-            assert os.sched_getparam(camera.pid).sched_priority == COMPUTE_RT_PRIORITY
-        else:
-            assert os.sched_getscheduler(camera.pid) == os.SCHED_OTHER
+        # process's bus threads at the lowest one (where this machine grants real-time scheduling at
+        # all) and its rendering thread at normal scheduling, so no compute runs real-time
         frames: list[m.RgbdFrame] = []
         with open_session(bus_endpoint) as session:
             bus = Bus(session)
             bus.subscribe(keys.CAMERA_RGBD, frames.append, camera_id="*")
             assert poll_until(lambda: len(frames) >= 10, 30.0)
             bus.close()
+        policies = thread_policies(camera.pid)  # the rendering thread has run by now
+        if os.sched_getscheduler(robot.pid) == os.SCHED_FIFO:
+            assert os.sched_getscheduler(camera.pid) == os.SCHED_FIFO
+            assert os.sched_getparam(camera.pid).sched_priority == COMPUTE_RT_PRIORITY
+            assert os.SCHED_OTHER in policies.values(), policies
+        else:
+            assert set(policies.values()) == {os.SCHED_OTHER}, policies
         assert {f.camera_id for f in frames} == {"left"}
         d = frames[-1].depth
         # the robot process placed the probe 2 cm above the plate: the camera sits about 15 cm from it

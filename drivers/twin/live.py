@@ -49,7 +49,7 @@ import numpy as np
 from bus import keys
 from bus.calibration import CalibrationError, load_calibration
 from bus.credentials import CredentialsError
-from bus.lifecycle import COMPUTE_RT_PRIORITY, announce_ready, compute_priority, request_realtime
+from bus.lifecycle import COMPUTE_RT_PRIORITY, announce_ready, background_priority, request_realtime
 from bus.messages import JointVelocityCommand, MessageError, RobotState, decode
 from bus.session import DEFAULT_HUB, HUB_ENV, Bus, BusConfigError, hub_endpoint, open_session
 from drivers.robot.kinematics import ProbeArm
@@ -343,7 +343,7 @@ class LiveTwin:
 
     def render_loop(self) -> None:
         """Render and publish the snapshots the physics loop hands over, oldest first."""
-        compute_priority()  # rendering must never delay the physics or the bus
+        background_priority()  # rendering must never delay the physics or the bus, nor be real-time
         twin = self.twin
         while True:
             with self._frames_ready:
@@ -427,10 +427,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.rt_priority and "robot" in kinds:
         request_realtime(args.rt_priority, "the twin's robot and its bus threads")
     elif args.rt_priority:
-        # the cameras and the scanner this process stands for run on their own silicon: at the lowest
-        # real-time priority (below the 1 kHz loops) a browser or a build on the workstation cannot
-        # starve them (at normal priority, with a browser on this 2-core machine, they delivered 15 of
-        # 30 Hz and 16 of 25 Hz with 0.3 s gaps; at this priority 30 and 25 Hz, about 0.45 of a core)
+        # the cameras and the scanner this process stands for run on their own silicon: their bus
+        # threads at the lowest real-time priority (below the 1 kHz loops), so a browser or a build on
+        # the workstation cannot delay a frame's way out; the rendering thread is a compute thread
+        # (see background_priority: real-time rendering filled a CPU and let the kernel's fair server stop
+        # the robot's loop for 50 ms)
         request_realtime(COMPUTE_RT_PRIORITY, "the twin's devices and their bus threads")
     try:
         with open_session(args.bus) as session:
