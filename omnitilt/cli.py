@@ -28,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "keys": ("omnitilt.status", "print the bus key table"),
     "calibrate": ("omnitilt.calibrate", "calibrate the wrist on the twin: stereo | hand-eye | probe"),
     "record": ("omnitilt.record", "start | stop | status a bus recording (MCAP, Foxglove channels)"),
+    "replay": (
+        "omnitilt.replay",
+        "publish a recording's driver streams onto the bus, or re-run it in lockstep",
+    ),
     "analyze": ("omnitilt.analyze", "the paper's metrics from a recording: tilt, normal, force, scores"),
 }
 

@@ -36,6 +36,14 @@ def test_file_then_overrides(tmp_path):
     assert cfg.perception.fit.patch_radius_m == 0.03
 
 
+def test_a_fixed_length_tuple_field_takes_its_values():
+    cfg = load_config(None, ["safety.workspace_min_b_m=[0.1, -0.5, 0.0]"])
+    assert cfg.safety.workspace_min_b_m == (0.1, -0.5, 0.0)
+    assert all(isinstance(v, float) for v in cfg.safety.workspace_min_b_m)
+    with pytest.raises(ConfigError, match=r"workspace_min_b_m.*3 values"):
+        load_config(None, ["safety.workspace_min_b_m=[0.1, 0.2]"])
+
+
 def test_parse_set_values():
     assert parse_set("a.b=1.5") == {"a": {"b": 1.5}}
     assert parse_set("a=true") == {"a": True}
