@@ -8,8 +8,10 @@ force / tilt / score series, events) that common robotics viewers open, and meta
 the backend's configuration and calibration, the recording's own settings and the scenario (the one
 ``record_start`` names, and the scene the twin reports on ``sim/truth``).
 
-Camera frames are large (≈ 2 MB per pair at 848×480): by default one camera frame in ``rgbd_every``
-is kept. Zenoh callbacks only enqueue; a writer thread decodes, converts and writes, and closes the
+Camera frames are large (≈ 2 MB per pair at 848×480): by default one frame in ``rgbd_every`` of
+each camera is kept (the same exposures of both, so the kept frames still make pairs); a recording
+may ask for another figure (``record_start`` with ``rgbd_every``, ``omnitilt record start
+--camera-every N``; 1 keeps every frame, which a lockstep replay needs). Zenoh callbacks only enqueue; a writer thread decodes, converts and writes, and closes the
 current chunk and flushes the file at least every ``FLUSH_PERIOD_S``, so a process killed outright
 (SIGKILL) leaves a file readable up to its last flushed chunk, and a slow disk never blocks the bus
 (a full queue is counted in ``dropped`` and reported).
@@ -36,6 +38,7 @@ from bus.messages import MAGIC, Message, MessageError, Truth, decode
 
 RAW_ENCODING = "omnitilt-otm1"
 CHUNK_BYTES = 256 * 1024  # a chunk closes at this size, or when the flush period ends
+MAX_RGBD_EVERY = 100  # the sparsest camera subsampling a recording may ask for
 FLUSH_PERIOD_S = 0.5  # the longest a written message waits in memory before reaching the file
 PROFILE = "omnitilt"
 
@@ -203,7 +206,8 @@ class Recorder:
         self._file: McapRecording | None = None
         self._path: Path | None = None
         self._dropped = 0
-        self._rgbd_seen = 0
+        self._rgbd_seen: dict[str, int] = {}  # camera frames seen per key in this recording
+        self._rgbd_keep = self.rgbd_every  # this recording's figure
         self._started = 0.0
         self._error = ""
         self._lock = threading.Lock()
@@ -226,9 +230,19 @@ class Recorder:
                 "duration_s": time.time() - self._started if self._thread is not None else 0.0,
             }
 
-    def start(self, name: str = "", scenario: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    def start(
+        self, name: str = "", scenario: Mapping[str, Any] | None = None, rgbd_every: int | None = None
+    ) -> dict[str, Any]:
         """Start a recording ``<name or session>-<date>-<time>.mcap``. scenario: what the launcher or
-        the operator says runs (name, profile, parameters), written as the ``scenario`` record."""
+        the operator says runs (name, profile, parameters), written as the ``scenario`` record.
+        rgbd_every: keep one frame in that many of each camera, 1–MAX_RGBD_EVERY (None: the
+        recorder's own figure)."""
+        every = self.rgbd_every if rgbd_every is None else rgbd_every
+        if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= MAX_RGBD_EVERY:
+            raise RecorderError(
+                f"rgbd_every {rgbd_every!r} must be a whole number of frames, 1–{MAX_RGBD_EVERY} "
+                "(1 keeps every camera frame)"
+            )
         with self._lock:
             if self._thread is not None:
                 raise RecorderError(f"already recording to {self._path}; stop it first")
@@ -242,7 +256,7 @@ class Recorder:
             metadata = dict(self.metadata)
             metadata["recording"] = {
                 "prefix": self.prefix,
-                "rgbd_every": str(self.rgbd_every),
+                "rgbd_every": str(every),
                 "started_unix_s": f"{time.time():.6f}",
                 "raw_encoding": RAW_ENCODING,
             }
@@ -257,7 +271,8 @@ class Recorder:
             except Exception:
                 stream.close()
                 raise
-            self._path, self._dropped, self._rgbd_seen, self._error = path, 0, 0, ""
+            self._path, self._dropped, self._rgbd_seen, self._error = path, 0, {}, ""
+            self._rgbd_keep = every
             self._started = time.time()
             self._thread = threading.Thread(
                 target=self._write, args=(self._file, stream), name="recorder", daemon=True
@@ -269,8 +284,9 @@ class Recorder:
     def _on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
         if key.endswith("/rgbd"):
-            self._rgbd_seen += 1
-            if self._rgbd_seen % self.rgbd_every:
+            seen = self._rgbd_seen.get(key, 0)
+            self._rgbd_seen[key] = seen + 1
+            if seen % self._rgbd_keep:
                 return
         try:
             self._queue.put_nowait((key, sample.payload.to_bytes(), time.time_ns()))

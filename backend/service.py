@@ -125,7 +125,11 @@ class BackendService:
                 )
             try:
                 info = (
-                    self.recorder.start(str(cmd.args.get("name", "")), scenario=scenario)
+                    self.recorder.start(
+                        str(cmd.args.get("name", "")),
+                        scenario=scenario,
+                        rgbd_every=cmd.args.get("rgbd_every"),
+                    )
                     if cmd.name == "record_start"
                     else self.recorder.stop()
                 )

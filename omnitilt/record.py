@@ -81,6 +81,14 @@ def main(argv: list[str]) -> int:
     )
     start.add_argument("--profile", default=None, help="the twin's error profile: ideal, bench or harsh")
     start.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
+    start.add_argument(
+        "--camera-every",
+        type=int,
+        default=None,
+        metavar="N",
+        help="keep one frame in N of each camera (default: the backend's, 10; 1 keeps every frame, "
+        "as a lockstep replay needs; about 1 GB a minute at 424x240)",
+    )
     sub.add_parser("stop", help="stop recording and finish the file")
     sub.add_parser("status", help="whether a recording runs, its file, counts and drops")
     for p in (start, sub.choices["stop"], sub.choices["status"]):
@@ -96,6 +104,8 @@ def main(argv: list[str]) -> int:
         cmd_args: dict[str, Any] = {"name": args.name}
         if scenario is not None:
             cmd_args["scenario"] = scenario
+        if args.camera_every is not None:
+            cmd_args["rgbd_every"] = args.camera_every
         return _send(args, Command(name="record_start", args=cmd_args, issuer="cli", role="cli"))
     name = "record_stop" if args.action == "stop" else "status"
     return _send(args, Command(name=name, issuer="cli", role="cli"))

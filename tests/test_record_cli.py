@@ -27,8 +27,10 @@ def test_record_start_status_stop_through_the_backend(tmp_path, bus_endpoint, ca
         loop.start()
         try:
             common = ["--bus", bus_endpoint, "--timeout", "5"]
+            assert main(["start", "--camera-every", "0", *common]) == 1
+            assert "rgbd_every 0 must be a whole number of frames, 1–100" in capsys.readouterr().err
             start = ["start", "--name", "cli", "--scenario", "flat", "--profile", "harsh", "--set", "seed=3"]
-            assert main([*start, *common]) == 0
+            assert main([*start, "--camera-every", "1", *common]) == 0
             started = capsys.readouterr().out
             assert started.startswith("recording") and "cli-" in started
             assert main(["start", *common]) == 1  # one recording at a time
@@ -56,5 +58,6 @@ def test_record_start_status_stop_through_the_backend(tmp_path, bus_endpoint, ca
     assert json.loads(md["config"]["control.contact_threshold_n"]) == core.cfg.control.contact_threshold_n
     assert md["calibration"]["source"] == core.calibration.source
     assert md["scenario"]["name"] == "flat" and md["scenario"]["profile"] == "harsh"
+    assert md["recording"]["rgbd_every"] == "1"
     assert json.loads(md["scenario"]["parameters.seed"]) == 3
     assert json.loads(md["scenario"]["overrides"]) == ["seed=3"]

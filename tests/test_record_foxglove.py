@@ -345,7 +345,7 @@ def test_full_rates_through_the_bus_lose_no_message(tmp_path, two_buses):
         published["wall_s"] = time.perf_counter() - start
 
     rgbd = keys.CAMERA_RGBD.full(camera_id="left")
-    kept = expected[rgbd] // 10  # one camera frame in 10 is kept
+    kept = -(-expected[rgbd] // 10)  # one frame in 10 of each camera is kept, the first of them too
     rec, path = _record(
         tmp_path, rec_session, pub, publish, rgbd_every=10, expect=total - expected[rgbd] + kept
     )
