@@ -10,6 +10,8 @@ Expected reply data entries (absent entries are reported on screen, never guesse
                "sweep_step_deg":  {"min": 0.2, "max": 10.0, "value": 1.0}}
     "roi": {"apex_row_px": ..., "apex_col_px": ..., "r_min_px": ..., "r_max_px": ..., "half_angle_rad": ...}
     "roi_error": "why the newest B-mode frame's fan describes no ROI"   (instead of "roi")
+
+:func:`calibration_text` is the line about the wrist calibration (procedure, age, camera serials).
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ import logging
 import math
 import threading
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from app.bmode import FanRoi, RoiError
@@ -108,3 +112,52 @@ class BackendInfo:
             if changed:
                 self.version += 1
         return changed
+
+
+def calibration_text(
+    provenance: dict[str, Any],
+    source: str,
+    now_utc: datetime,
+    connected_serials: dict[str, str] | None,
+) -> tuple[str, str]:
+    """(the line about the wrist calibration, a warning or "") for the console.
+
+    provenance: the calibration file's ``provenance`` section (``created_utc``, ISO 8601 UTC;
+    ``procedure``; ``camera_serials``: camera id → serial); empty for the typed-in ``default.json``.
+    source: the file's path. now_utc: an aware UTC datetime. connected_serials: camera id → serial of
+    the connected cameras, or None when they are not known (nothing on the bus reports them).
+    The warning names each camera whose connected serial differs from the file's.
+    """
+    name = Path(source).name or "(none)"
+    created = provenance.get("created_utc")
+    procedure = provenance.get("procedure")
+    if not isinstance(created, str) or not isinstance(procedure, str):
+        return f"Calibration {name}: typed in (no procedure, no date)", ""
+    try:
+        stamp = datetime.fromisoformat(created)
+    except ValueError:
+        return f"Calibration {name}: {procedure}, date unreadable ({created!r})", ""
+    if stamp.tzinfo is None:
+        stamp = stamp.replace(tzinfo=UTC)
+    line = f"Calibration {name}: {procedure}, {_age(now_utc - stamp)} old"
+    if connected_serials is None:
+        return line, ""
+    expected = provenance.get("camera_serials")
+    expected = expected if isinstance(expected, dict) else {}
+    differ = [
+        f"{cid} is {serial}, the file has {expected.get(cid)}"
+        for cid, serial in sorted(connected_serials.items())
+        if expected.get(cid) != serial
+    ]
+    if not differ:
+        return line, ""
+    return line, "Cameras differ from the calibration (recalibrate): " + "; ".join(differ)
+
+
+def _age(delta: timedelta) -> str:
+    """'42 s', '5 min', '3 h' or '12 d' (a negative age, a clock skew, reads as 0 s)."""
+    s = max(0.0, delta.total_seconds())
+    for unit, size in (("d", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if s >= size:
+            return f"{int(s // size)} {unit}"
+    return f"{int(s)} s"

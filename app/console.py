@@ -74,7 +74,7 @@ from app.webserver import (
 )
 from app.wording import status_html
 from bus import keys
-from bus.calibration import load_calibration
+from bus.calibration import load_calibration, newest_calibration_path
 from bus.messages import BmodeFrame, Command, ImageScore, TeleopTwist
 from bus.session import Bus
 
@@ -138,7 +138,7 @@ class Console:
     def __init__(self, options: ConsoleOptions, bus: Bus) -> None:
         self.options = options
         self.bus = bus
-        self.calibration = load_calibration(options.calibration)
+        self.calibration = load_calibration(options.calibration or newest_calibration_path())
         self.access = AccessControl(options.tokens)
         self.audit = AuditLog(options.audit_log)
         self.gateway = CommandGateway(self.access, self.audit, bus.request)
@@ -455,7 +455,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bmode-fps", type=float, default=30.0, help="maximum B-mode frame rate to the browsers")
     p.add_argument("--bmode-quality", type=int, default=75, help="B-mode JPEG quality (20-95)")
     p.add_argument(
-        "--calibration", default=None, help="wrist calibration file (default static/calibration/default.json)"
+        "--calibration",
+        default=None,
+        help="wrist calibration file (default: the newest in static/calibration/, as the backend's)",
     )
     p.add_argument("--no-robot-model", action="store_true", help="do not load the FR3 meshes (faster start)")
     p.add_argument(

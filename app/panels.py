@@ -11,18 +11,39 @@ from __future__ import annotations
 import html
 import math
 import threading
-from typing import TYPE_CHECKING, Any
+from datetime import UTC, datetime
+from typing import Any, Protocol
 
 import numpy as np
 import viser
 
-from app.backend_info import Bounds
+from app.backend_info import BackendInfo, Bounds, calibration_text
 from app.cloud import COLOURINGS
-from app.commands import Outcome
-from app.roles import Action, Role
+from app.commands import CommandGateway, Outcome
+from app.roles import AccessControl, Action, Role
+from app.scene import SceneView
+from bus.calibration import Calibration
 
-if TYPE_CHECKING:
-    from app.console import Console
+
+class PanelContext(Protocol):
+    """What a client's panel needs of the console process (:class:`app.console.Console` is one):
+    the access control and command gateway it acts through, the backend's limits and settings, the
+    shared 3D scene, the wrist calibration it names, and the jog and teleop path of the arm."""
+
+    access: AccessControl
+    gateway: CommandGateway
+    backend_info: BackendInfo
+    scene: SceneView
+    calibration: Calibration
+
+    def jog_direction(self, axis: str) -> np.ndarray:
+        """Unit direction (3,) in {b} of the probe's x ("x") or y ("y") axis along the skin."""
+        ...
+
+    def publish_teleop(self, v_b: np.ndarray) -> None:
+        """Publish a lateral teleop twist (3,) in m/s in {b}, as the SpaceMouse would."""
+        ...
+
 
 JOG_HZ = 20.0
 SWEEP_AXES = ("out", "in", "both")
@@ -31,7 +52,7 @@ SWEEP_AXES = ("out", "in", "both")
 class ClientPanel:
     """The widgets of one connected browser. Thread-safe: rebuilt from viser's callback threads."""
 
-    def __init__(self, console: Console, client: viser.ClientHandle) -> None:
+    def __init__(self, console: PanelContext, client: viser.ClientHandle) -> None:
         self.console = console
         self.client = client
         self.cid = client.client_id
@@ -46,6 +67,7 @@ class ClientPanel:
         self._jogging: str | None = None
         gui = client.gui
         self._reply = gui.add_html("", order=1.0)
+        self._calibration = gui.add_html(calibration_html(console.calibration), order=1.5)
         with gui.add_folder("Display", order=20.0, expand_by_default=False):
             colouring = gui.add_dropdown("Point colours", COLOURINGS, initial_value="texture")
 
@@ -378,3 +400,14 @@ class ClientPanel:
             self._controls = self._access = self._estop_panel = self._estop_command = None
             self._lease_bound = []
             self._widgets = {}
+
+
+def calibration_html(calibration: Any) -> str:
+    """The calibration line (and its warning, in red) as HTML: the console's wrist calibration file,
+    its procedure and age. The connected cameras' serials are not on the bus (the frames carry the
+    camera id only), so the serial warning has nothing to compare yet."""
+    line, warning = calibration_text(calibration.provenance, calibration.source, datetime.now(UTC), None)
+    out = f'<div data-testid="calibration" style="padding:2px 4px">{html.escape(line)}</div>'
+    if warning:
+        out += f'<div data-testid="calibration-warning" style="padding:2px 4px;color:#ff6b6b">{html.escape(warning)}</div>'
+    return out

@@ -440,6 +440,8 @@ def sim_children(args: argparse.Namespace) -> list[ChildSpec]:
         ]
         for origin in args.allowed_origin:
             console += ["--allowed-origin", origin]
+        if args.calibration:  # the console draws and names the calibration the backend runs on
+            console += ["--calibration", args.calibration]
         # half as far above the workstation's default as the rest: the devices whose staleness stops the
         # arm come first when the machine is short of CPU, and the operator's screen drops frames first
         children.append(

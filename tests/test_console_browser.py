@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -102,6 +103,9 @@ def test_sweep_markers_choose_a_tilt_and_the_roi_is_drawn(system, operator, arti
     wait_until(
         lambda: console.backend_info.bounds("force_setpoint_n") is not None, 20, "the backend's bounds"
     )
+    # the panel names the wrist calibration the console runs with
+    name = Path(console.calibration.source).name
+    page.locator("[data-testid=calibration]", has_text=f"Calibration {name}:").wait_for()
     page.get_by_role("button", name="Enable").click()
     page.locator("[data-testid=reply]", has_text="enable: accepted").wait_for()
     page.get_by_role("button", name="Approach the skin").click()

@@ -8,6 +8,7 @@ import dataclasses
 import json
 import math
 import time
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from app.audit import AuditLog
-from app.backend_info import BackendInfo
+from app.backend_info import BackendInfo, calibration_text
 from app.bmode import ROI_COLOUR, FanRoi, RoiError, render_bmode
 from app.cloud import BYTES_PER_POINT, decimate, height_colors, point_budget, residual_colors
 from app.commands import CommandGateway
@@ -391,3 +392,24 @@ def test_the_robot_stream_is_decoded_when_shown_and_bad_payloads_are_counted(bus
         live.close()
         bus.close()
     assert isinstance(got, m.RobotState) and got.seq == 5
+
+
+def test_the_console_line_gives_procedure_age_and_a_serial_warning() -> None:
+    now = datetime(2025, 3, 1, 12, 0, tzinfo=UTC)
+    prov = {
+        "procedure": "hand-eye",
+        "created_utc": (now - timedelta(hours=5, minutes=3)).isoformat(),
+        "camera_serials": {"left": "A1", "right": "B2"},
+    }
+    line, warning = calibration_text(
+        prov, "/x/calibration-1-hand-eye.json", now, {"left": "A1", "right": "B2"}
+    )
+    assert line == "Calibration calibration-1-hand-eye.json: hand-eye, 5 h old" and warning == ""
+    _, warning = calibration_text(prov, "/x/c.json", now, {"left": "A1", "right": "Z9"})
+    assert warning == "Cameras differ from the calibration (recalibrate): right is Z9, the file has B2"
+    _, warning = calibration_text(prov, "/x/c.json", now, None)
+    assert warning == ""  # unknown serials: nothing to compare
+    line, _ = calibration_text({}, "/x/default.json", now, None)
+    assert line == "Calibration default.json: typed in (no procedure, no date)"
+    prov["created_utc"] = (now - timedelta(seconds=40)).isoformat()
+    assert calibration_text(prov, "c.json", now, None)[0].endswith("40 s old")
