@@ -203,14 +203,14 @@ class BackendCore:
             view=self.cfg.core.view,
         )
         self._lock = threading.RLock()
-        cc = self.cfg.core
-        self._meters = {name: StreamMeter(cc.rate_window_s) for name in STREAMS}
+        co = self.cfg.core
+        self._meters = {name: StreamMeter(co.rate_window_s) for name in STREAMS}
         self._alive: dict[str, bool] = {}
         self._robot: RobotState | None = None  # the newest state, its wrench tared
         self._wrenches: collections.deque[np.ndarray] = collections.deque(maxlen=TARE_STATES)
         self._tare = np.zeros(6)
         self._degraded: dict[str, str] = {}
-        self._poses = StampedHistory(cc.pose_history_s)  # T_b_p (4, 4) by robot state stamp
+        self._poses = StampedHistory(co.pose_history_s)  # T_b_p (4, 4) by robot state stamp
         self._frames: dict[str, collections.deque[RgbdFrame]] = {
             "left": collections.deque(maxlen=4),
             "right": collections.deque(maxlen=4),
@@ -222,7 +222,7 @@ class BackendCore:
         self._teleop_arrival = -math.inf
         self._surface: _Surface | None = None
         self._estimate: SurfaceEstimate | None = None
-        self._tilts = StampedHistory(cc.tilt_history_s)  # (tilt, inplane) rad by control step time
+        self._tilts = StampedHistory(co.tilt_history_s)  # (tilt, inplane) rad by control step time
         self._out: ControlOutput | None = None
         self._out_normal: np.ndarray | None = None
         self._decision: SafetyDecision | None = None
@@ -231,12 +231,12 @@ class BackendCore:
         self._loop: dict[str, Any] = {}
         self._events: list[Event] = []
         self._last_event = ""
-        self._seq = collections.Counter()
+        self._seq: collections.Counter[str] = collections.Counter()
         self._rois: dict[tuple[Any, ...], np.ndarray] = {}
         tau = self.cfg.core.normal_filter_tau_s
         self._normal_filter = NormalFilter(tau) if tau > 0.0 else None
-        self._stamp_lag_s = cc.camera_stamp_lag_s  # the lag perception places frames with (s)
-        self._stamp_lag = StampLagEstimator(cc.camera_stamp_lag_s) if cc.estimate_stamp_lag else None
+        self._stamp_lag_s = co.camera_stamp_lag_s  # the lag perception places frames with (s)
+        self._stamp_lag = StampLagEstimator(co.camera_stamp_lag_s) if co.estimate_stamp_lag else None
 
     # ----------------------------------------------------------------------------------------------
     # helpers
@@ -474,11 +474,13 @@ class BackendCore:
             )
         else:
             frames = {f.camera_id: f for f in pair}
-            result = self.perception.process(frames, poses[newer], frame_poses=poses)
+            found = {k: T for k, T in poses.items() if T is not None}  # every one, here
+            result = self.perception.process(frames, found[newer], frame_poses=found)
             est = self._estimate_from(seq, stamp, result)
         with self._lock:
-            if est.valid and omega is not None:
-                self._stamp_lag_s = self._stamp_lag.observe(stamp - lag, lag, result.fit.normal, omega)
+            fit = result.fit if est.valid else None
+            if fit is not None and omega is not None and self._stamp_lag is not None:
+                self._stamp_lag_s = self._stamp_lag.observe(stamp - lag, lag, fit.normal, omega)
             self._estimate = est
             if est.valid:
                 self._surface = _Surface(normal_b=est.normal_b.copy(), stamp_s=stamp, estimate=est)

@@ -189,13 +189,13 @@ class Recording:
 
         from bus.messages import to_dict
 
-        np.savez_compressed(
-            path,
+        arrays: dict[str, Any] = {
             **self.arrays,
-            scores=self.scores,
-            surfaces=self.surfaces,
-            events=np.array(json.dumps([to_dict(e) for e in self.events])),
-        )
+            "scores": self.scores,
+            "surfaces": self.surfaces,
+            "events": np.array(json.dumps([to_dict(e) for e in self.events])),
+        }
+        np.savez_compressed(path, **arrays)
 
 
 @contextlib.contextmanager
@@ -358,7 +358,9 @@ class Lockstep:
             due = t + self._camera_delivery_s
             with _worker_errors():
                 item = (
-                    worker.submit("camera", snap, due_s=due) if worker is not None else twin.camera_frames()
+                    worker.submit("camera", snap, due_s=due)
+                    if worker is not None and snap is not None
+                    else twin.camera_frames()
                 )
             self._pending_camera.append((due, item))
             self._next_camera += 1.0 / twin.camera_hz
@@ -370,7 +372,11 @@ class Lockstep:
             truth_tilt = twin.truth().tilt_rad
             due = t + self.cfg.bmode_latency_s
             with _worker_errors():
-                item = worker.submit("bmode", snap, due_s=due) if worker is not None else twin.bmode()
+                item = (
+                    worker.submit("bmode", snap, due_s=due)
+                    if worker is not None and snap is not None
+                    else twin.bmode()
+                )
             self._pending_bmode.append((due, truth_tilt, item))
             self._next_bmode += 1.0 / twin.bmode_hz
             if worker is None:

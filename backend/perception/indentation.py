@@ -304,7 +304,7 @@ def _refit_once(
         A = np.column_stack([*skin, *offsets, *(c[use] for cols in sides.values() for c in cols)])
         coef, w, cond = _robust_solve(A, z, opts, cfg)
         sinks = _sinks(coef, sides, k)
-        rising = min(sinks, key=sinks.get, default=None)
+        rising = min(sinks, key=lambda side: sinks[side], default=None)
         if rising is None or sinks[rising] >= 0.0:
             break
         del sides[rising]

@@ -272,7 +272,7 @@ class Perception:
             labels[counts.get(CAMERAS[0], 0) :] = 1
         groups = None if labels is None else np.compress(near, labels)
         fit = fit_with_options(crop, tip, self.cfg.model, view, o, groups)
-        if self._refit and self._touches(fit, tip):
+        if self._footprint is not None and self._touches(fit, tip):  # set exactly when refitting
             wide = np.einsum("ij,ij->j", d, d) <= self._refit_crop2
             points = np.compress(wide, Pt, axis=1).T
             wide_groups = None if labels is None else np.compress(wide, labels)

@@ -392,7 +392,7 @@ def sensor_frame(
         out = valid & (rng.random((H, W), dtype=np.float32) < sensor.outlier_fraction)
         z[out] += rng.uniform(-sensor.outlier_range_m, sensor.outlier_range_m, int(out.sum()))
     holes = (rng.random((H, W), dtype=np.float32) < sensor.hole_fraction / 19.0).astype(np.uint8)
-    holes = cv2.dilate(holes, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    holes = np.asarray(cv2.dilate(holes, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))), np.uint8)
     min_z = sensor.min_z_m if sensor.min_z_m is not None else d405_min_z_m(W)
     keep = valid & (holes == 0) & (z >= min_z) & (z <= sensor.max_range_m)
     depth = np.zeros((H, W), np.uint16)
@@ -437,8 +437,8 @@ def sample_patch(
     e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    ring = [tip + radius_m * (math.cos(a) * e1 + math.sin(a) * e2) for a in np.linspace(0, 2 * math.pi, 33)]
-    ring = np.array([*ring, tip])
+    around = [tip + radius_m * (math.cos(a) * e1 + math.sin(a) * e2) for a in np.linspace(0, 2 * math.pi, 33)]
+    ring = np.array([*around, tip])
     chunks: list[np.ndarray] = []
     have = 0
     cams = ("left", "right")

@@ -120,7 +120,8 @@ class D405:
         self._seed = seed
         self._index = index
         rng = np.random.default_rng(np.random.SeedSequence([seed, 300, index]))
-        offset = tuple(float(x) for x in rng.uniform(-0.01, 0.01, 2) * np.array([mode.width, mode.height]))
+        ox, oy = rng.uniform(-0.01, 0.01, 2) * np.array([mode.width, mode.height])
+        offset = (float(ox), float(oy))
         self.K = intrinsics(mode.width, mode.height, offset)
         W, H = mode.width, mode.height
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]

@@ -43,6 +43,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -202,7 +203,7 @@ class LiveTwin:
         cal = twin.calibration
         self._arm = ProbeArm(cal.T_f_p, cal.flange_link)  # the nominal arm, as the real driver knows it
         self._state: RobotState | None = None
-        self._subscriptions: list[object] = []
+        self._subscriptions: list[Any] = []  # zenoh subscribers, undeclared at the end
         self.push_requested = threading.Event()  # set by SIGUSR1: start the scenario's push
         self.rt_priority = 0  # SCHED_FIFO priority granted to the physics loop (0: normal)
 
@@ -304,10 +305,11 @@ class LiveTwin:
                 if serve_robot:
                     if dt > 0:
                         twin.step(dt, self._command_for(now))
-                    state = twin.robot_state()
-                    if self.reflex.mode != state.mode:
-                        state = dataclasses.replace(state, mode=self.reflex.mode)
-                    self._state = state
+                    robot = twin.robot_state()
+                    if self.reflex.mode != robot.mode:
+                        robot = dataclasses.replace(robot, mode=self.reflex.mode)
+                    self._state = robot
+                    state: RobotState | None = robot
                     truth = twin.truth() if tick % truth_every == 0 else None
                 else:
                     self._follow_bus(next_t)
@@ -385,7 +387,7 @@ class LiveTwin:
                 self._frames_ready.notify()
             render.join(timeout=5.0)
             for sub in self._subscriptions:
-                sub.undeclare()  # type: ignore[attr-defined]
+                sub.undeclare()
 
     def _alive_names(self) -> list[str]:
         names = [f"camera-{c}" for c in self.cameras]

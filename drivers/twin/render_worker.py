@@ -174,8 +174,10 @@ class _Server:
             self.read()
         slot = ring.free.popleft()
         base = slot * ring.slot_bytes
+        buf = ring.shm.buf
+        assert buf is not None  # an open segment has its buffer
         for view, offset in zip(views, offsets):
-            ring.shm.buf[base + offset : base + offset + view.nbytes] = view
+            buf[base + offset : base + offset + view.nbytes] = view
         layout = [(base + offset, view.nbytes) for view, offset in zip(views, offsets)]
         try:
             self.conn.send(
@@ -387,6 +389,7 @@ class RenderWorker:
         if shm is None:
             shm = self._maps[name] = SharedMemory(name=name)
         out = []
+        assert shm.buf is not None  # an open segment has its buffer
         for offset, nbytes in layout:
             buf = np.empty(nbytes, dtype=np.uint8)
             buf[:] = np.frombuffer(shm.buf, dtype=np.uint8, count=nbytes, offset=offset)

@@ -717,7 +717,7 @@ def valid_keys() -> list[str]:
 def _default(f: dataclasses.Field) -> Any:
     if f.default is not dataclasses.MISSING:
         return f.default
-    return f.default_factory()  # type: ignore[misc]
+    return f.default_factory()  # type: ignore[misc,operator]
 
 
 def _coerce(key: str, default: Any, value: Any) -> Any:
@@ -764,7 +764,8 @@ def _build(data: Mapping[str, Any]) -> Scenario:
                         f"unknown scenario key '{name}.{k}'; valid keys in [{name}]: {', '.join(sub_fields)}"
                     )
                 kwargs[k] = _coerce(f"{name}.{k}", getattr(default, k), v)
-            top[name] = type(default)(**kwargs)
+            section: Any = type(default)
+            top[name] = section(**kwargs)
         elif name in FREE_SECTIONS:
             if not isinstance(value, Mapping):
                 raise ScenarioError(f"{name} must be a table of keys, got {value!r}")

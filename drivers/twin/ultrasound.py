@@ -231,7 +231,8 @@ class BmodeSimulator:
         fz = np.floor(g[2])
         wz = (g[2] - fz).reshape(grid)
         rows = (fz * (n + 1) + g[1]).reshape(grid)
-        v = cv2.remap(self._atlas, *cv2.convertMaps(g[0].reshape(grid), rows, cv2.CV_16SC2), cv2.INTER_LINEAR)
+        map_xy, map_frac = cv2.convertMaps(g[0].reshape(grid), rows, cv2.CV_16SC2)
+        v = cv2.remap(self._atlas, map_xy, map_frac, cv2.INTER_LINEAR)
         re0, im0, re1, im1 = (c.astype(np.float32) for c in cv2.split(v))
         offset = np.float32(127.5)
         re1 -= re0
@@ -317,18 +318,19 @@ class BmodeSimulator:
             start = int(self._rng.integers(0, self._noise_bank.size - ns * nb))
             part += noise_amp * self._noise_bank[start : start + ns * nb].reshape(ns, nb)
             rf.append(part)
-        env = cv2.magnitude(*rf)
+        env = np.asarray(cv2.magnitude(rf[0], rf[1]), np.float32)  # float32 already: no copy
         env *= np.float32(1.0 / self._env_ref)
         np.maximum(env, np.float32(1e-12), out=env)
-        db = cv2.log(env)
+        db = np.asarray(cv2.log(env), np.float32)
         db *= np.float32(20.0 / math.log(10.0))
         db += self._tgc_db
         # Log compression into 0..255 (the noise floor and anything below the window are black).
         db -= np.float32(cfg["white_db"] - cfg["dynamic_range_db"])
         db *= np.float32(255.0 / cfg["dynamic_range_db"])
         polar = cv2.convertScaleAbs(np.maximum(db, 0.0, out=db))  # rounds and saturates to 0..255 uint8
+        map_x, map_y = self._scan_maps
         image = cv2.remap(
-            polar, *self._scan_maps, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+            polar, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
         )
         frame = BmodeFrame(
             seq=self._seq,
