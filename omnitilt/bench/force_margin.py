@@ -152,7 +152,7 @@ def main(argv: list[str]) -> int:
     print("\nclosed loop on the plate (3 N → 7 N), kinematic plant:")
     loops = []
     for period, late in CLOSED_LOOP:
-        res = {"period_s": period, "lateness_s": late}
+        res: dict[str, Any] = {"period_s": period, "lateness_s": late}
         res["scheduled"] = closed_loop(cfg, period, late)
         res["unscheduled"] = closed_loop(ControlConfig(force_stiffness_max_n_per_m=10.0), period, late)
         loops.append(res)

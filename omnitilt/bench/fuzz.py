@@ -167,7 +167,7 @@ def non_finite_literal(payload: bytes, rnd: random.Random) -> bytes:
 
 
 def wrong_type(payload: bytes, rnd: random.Random) -> bytes:
-    values = ("x", "", [], [1], {}, {"a": 1}, None, True, 1, 1.5)
+    values: tuple[Any, ...] = ("x", "", [], [1], {}, {"a": 1}, None, True, 1, 1.5)
     return _edit(
         payload, rnd, lambda v: True, lambda v: rnd.choice([x for x in values if type(x) is not type(v)])
     )

@@ -36,6 +36,7 @@ import math  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -239,7 +240,7 @@ def bench_fit(sizes: tuple[int, ...], patches_per_scene: int, with_cgal_200k: bo
                             refused += 1
                         else:
                             errs[name].append(angle_deg(n, truth))
-            row = _stats_ms(times, cpu_times)
+            row: dict[str, Any] = dict(_stats_ms(times, cpu_times))
             if prepare is not None:
                 row["prep_median_ms"] = float(np.median(prep_times) * 1e3)
             row["error_deg_median"] = {s: float(np.median(e)) if e else None for s, e in errs.items()}

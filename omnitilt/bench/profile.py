@@ -31,7 +31,7 @@ from omnitilt.bench.system import OMNITILT_CHILDREN, bring_to_tracking
 
 def thread_cpu(pid: int) -> dict[str, float]:
     """Thread name → CPU seconds so far (threads of the same name summed)."""
-    out: collections.Counter[str] = collections.Counter()
+    out: collections.defaultdict[str, float] = collections.defaultdict(float)
     hz = os.sysconf("SC_CLK_TCK")
     for tid in os.listdir(f"/proc/{pid}/task"):
         try:

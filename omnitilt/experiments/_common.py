@@ -399,9 +399,9 @@ CLEAN = Metric(
 )
 
 
-def across(values: Sequence[float]) -> dict[str, float]:
+def across(values: Sequence[float | None]) -> dict[str, float]:
     """mean, std (sample, n − 1; 0 for one value), p90 (linear interpolation), min and max of the
-    finite ``values``; NaN when none is finite."""
+    finite ``values`` (None: a failed seed, left out); NaN when none is finite."""
     x = np.asarray([v for v in values if v is not None], dtype=float)
     x = x[np.isfinite(x)]
     if not len(x):
@@ -691,8 +691,10 @@ def _results_json(
     the paper and the checks."""
     profile = run_info["profile"]
     if single:
+        result = main[0].result
+        assert result is not None, "a single-seed run writes its JSON only when the seed ran"
         return {
-            **{k: v for k, v in main[0].result.items() if not k.startswith("_")},
+            **{k: v for k, v in result.items() if not k.startswith("_")},
             "run": run_info,
             "checks": checked,
         }

@@ -193,7 +193,7 @@ def _jobs(args: argparse.Namespace, seeds: list[int]) -> list[tuple[str, argpars
 
 
 def _shares(
-    e2: dict[str, dict[str, float]], profile: str, protocol: str, err: str
+    e2: dict[str, dict[tuple[str, str], float]], profile: str, protocol: str, err: str
 ) -> dict[str, dict[str, float]]:
     """Family → {"on": share %, "without": share %} of the variance of ``err`` on ``protocol``."""
     ideal, full = e2["ideal"][(protocol, err)], e2[profile][(protocol, err)]

@@ -27,7 +27,7 @@ SCENE = "flat"
 TARGETS_DEG = (-40.0, -30.0, -20.0, -10.0, 10.0, 20.0, 30.0, 40.0)
 BAND_DEG = 2.0
 SETTLE_GOAL_S = 1.5  # the target: every target settles within this
-PAPER = {
+PAPER: dict[str, Any] = {
     "mae_deg": "1.06 ± 0.66",
     "max_std_deg": 0.13,
     "settled": "7 of 8",
