@@ -811,8 +811,11 @@ class BackendCore:
     # ----------------------------------------------------------------------------------------------
     # reporting
 
-    def status(self, now_s: float) -> ControlStatus:
-        """Workflow state, setpoints, measured angles and force, streams, loop statistics and safety."""
+    def status(self, now_s: float, *, reply: bool = False) -> ControlStatus:
+        """Workflow state, setpoints, measured angles and force, streams, loop statistics and safety.
+
+        reply: for an answer to a ``status`` query rather than the published status stream; the two
+        are numbered apart, so the stream's numbers have no gaps (a recording is checked by them)."""
         with self._lock:
             out = self._out
             state = self._robot
@@ -821,7 +824,7 @@ class BackendCore:
             streams = self._stream_report(now_s)
             self._note_degraded(now_s, streams)
             return ControlStatus(
-                seq=self._next_seq("status"),
+                seq=self._next_seq("status_reply" if reply else "status"),
                 stamp_s=max(0.0, now_s),
                 state=self.workflow.state,
                 enabled=self.workflow.enabled,

@@ -11,10 +11,11 @@ the backend's configuration and calibration, the recording's own settings and th
 Camera frames are large (≈ 2 MB per pair at 848×480): by default one frame in ``rgbd_every`` of
 each camera is kept (the same exposures of both, so the kept frames still make pairs); a recording
 may ask for another figure (``record_start`` with ``rgbd_every``, ``omnitilt record start
---camera-every N``; 1 keeps every frame, which a lockstep replay needs). Zenoh callbacks only enqueue; a writer thread decodes, converts and writes, and closes the
-current chunk and flushes the file at least every ``FLUSH_PERIOD_S``, so a process killed outright
+--camera-every N``; 1 keeps every frame, which a lockstep replay needs).
+
+Zenoh callbacks only enqueue; a writer thread decodes, converts and writes, and closes the current chunk and flushes the file at least every ``FLUSH_PERIOD_S``, so a process killed outright
 (SIGKILL) leaves a file readable up to its last flushed chunk, and a slow disk never blocks the bus
-(a full queue is counted in ``dropped`` and reported).
+(a queue past ``QUEUE_BYTES`` of payload is counted in ``dropped`` and reported).
 """
 
 from __future__ import annotations
@@ -39,6 +40,11 @@ from bus.messages import MAGIC, Message, MessageError, Truth, decode
 RAW_ENCODING = "omnitilt-otm1"
 CHUNK_BYTES = 256 * 1024  # a chunk closes at this size, or when the flush period ends
 MAX_RGBD_EVERY = 100  # the sparsest camera subsampling a recording may ask for
+#: payload bytes that may wait for the writer (≈ 15 s of the whole system at full rates, 2.2 GB a
+#: minute with every camera frame): the writer stalls for a second and more at times on a loaded
+#: machine (a queue of 2000 messages overflowed 3,722 times in a 10-minute full-rate recording);
+#: past this the newest messages are dropped and counted
+QUEUE_BYTES = 512 * 2**20
 FLUSH_PERIOD_S = 0.5  # the longest a written message waits in memory before reaching the file
 PROFILE = "omnitilt"
 
@@ -188,7 +194,7 @@ class Recorder:
         directory: str | Path,
         *,
         rgbd_every: int = 10,
-        queue_size: int = 2000,
+        queue_bytes: int = QUEUE_BYTES,
         calibration: Calibration | None = None,
         metadata: Mapping[str, Mapping[str, str]] | None = None,
     ) -> None:
@@ -200,7 +206,10 @@ class Recorder:
         self.metadata = {k: dict(v) for k, v in (metadata or {}).items()}
         if calibration is not None:
             self.metadata.setdefault("calibration", calibration_metadata(calibration))
-        self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue(maxsize=queue_size)
+        self.queue_bytes = int(queue_bytes)
+        self._queue: queue.Queue[tuple[str, bytes, int] | None] = queue.Queue()
+        self._queued_bytes = 0  # payload bytes waiting for the writer (bounded by queue_bytes)
+        self._bytes_lock = threading.Lock()
         self._sub: Any = None
         self._thread: threading.Thread | None = None
         self._file: McapRecording | None = None
@@ -272,6 +281,7 @@ class Recorder:
                 stream.close()
                 raise
             self._path, self._dropped, self._rgbd_seen, self._error = path, 0, {}, ""
+            self._queued_bytes = 0
             self._rgbd_keep = every
             self._started = time.time()
             self._thread = threading.Thread(
@@ -288,10 +298,13 @@ class Recorder:
             self._rgbd_seen[key] = seen + 1
             if seen % self._rgbd_keep:
                 return
-        try:
-            self._queue.put_nowait((key, sample.payload.to_bytes(), time.time_ns()))
-        except queue.Full:
-            self._dropped += 1
+        payload = sample.payload.to_bytes()
+        with self._bytes_lock:
+            if self._queued_bytes + len(payload) > self.queue_bytes:
+                self._dropped += 1
+                return
+            self._queued_bytes += len(payload)
+        self._queue.put_nowait((key, payload, time.time_ns()))
 
     def _write(self, recording: McapRecording, stream: IO[bytes]) -> None:
         """The writer thread: write queued messages, flush every FLUSH_PERIOD_S, finish on None.
@@ -310,6 +323,8 @@ class Recorder:
                     break
                 key, payload, t_ns = item
                 if key:
+                    with self._bytes_lock:
+                        self._queued_bytes -= len(payload)
                     with self._lock:
                         recording.write(key, payload, t_ns)
                 if time.monotonic() - last_flush >= FLUSH_PERIOD_S:

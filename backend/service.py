@@ -110,7 +110,7 @@ class BackendService:
     def handle_command(self, cmd: Command) -> CommandReply:
         now = time.time()
         if cmd.name == "status":
-            data = to_dict(self.core.status(now))
+            data = to_dict(self.core.status(now, reply=True))
             data["dropped"] = dict(self.bus.dropped)
             data["unauthorized"] = dict(self.bus.unauthorized)
             data["recording"] = self.recorder.info()

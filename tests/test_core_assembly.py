@@ -104,6 +104,14 @@ def test_control_step_without_robot_state_is_zero(core):
     assert out.dq.tolist() == [0.0] * 7 and out.source_stamp_s == 0.0
 
 
+def test_status_replies_are_numbered_apart_from_the_status_stream(core):
+    published = [core.status(1.0).seq]
+    replies = [core.status(1.0 + k * 0.01, reply=True).seq for k in range(3)]
+    published.append(core.status(1.1).seq)
+    assert published[1] == published[0] + 1, "a reply took a number of the published stream"
+    assert replies == [replies[0], replies[0] + 1, replies[0] + 2]
+
+
 def test_status_reports_streams_state_and_loop(core, twin):
     for k in range(20):
         feed(core, twin, 1.0 + k * 0.01, cameras=k % 3 == 0)

@@ -1,15 +1,27 @@
-"""``omnitilt bench record``: the recorder's writer on full-rate traffic, offline (no bus needed).
+"""``omnitilt bench record``: the recorder's writer on full-rate traffic.
 
-It writes a full-rate message mix (real messages at the default device rates, one camera frame in ten
-as the recorder keeps them) into a real MCAP file with the recorder's own writer as fast as it can,
-and reports records per second, how many seconds of full-rate traffic one second of writing keeps up
-with, the CPU share full-rate recording costs and the file size per minute.
+Offline (default, no bus needed): it writes a full-rate message mix (real messages at the default
+device rates, one camera frame in ten as the recorder keeps them) into a real MCAP file with the
+recorder's own writer as fast as it can, and reports records per second, how many seconds of
+full-rate traffic one second of writing keeps up with, the CPU share full-rate recording costs and
+the file size per minute.
+
+Live (``--live``): the whole system on the twin (``omnitilt sim``, abdomen, tracking) is recorded by
+its own backend for ``--seconds`` with ``--camera-every`` (default 1: every camera frame), and the
+file is checked against what was published: every bus message carries its publisher's sequence
+number per key, so for each recorded key the messages published while it recorded are the span of
+its sequence numbers, and the ones missing from the file are the gaps in it. Reports per key the
+recorded and published counts, the file size per minute and the recorder's own drop count.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
+import itertools
 import json
+import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -186,13 +198,134 @@ def bench(
     }
 
 
+def published_count(numbers: list[int]) -> int:
+    """How many messages a publisher sent over the span of the sequence ``numbers`` it was received
+    with (in order): a stream that forwards one message in k of another's numbering (the 100 Hz
+    robot state) steps by k, the commonest step; numbering that goes back (a publisher restarted)
+    starts a new span."""
+    steps = collections.Counter(b - a for a, b in itertools.pairwise(numbers) if b > a)
+    step = steps.most_common(1)[0][0] if steps else 1
+    published, start = 0, numbers[0]
+    for prev, cur in itertools.pairwise(numbers):
+        if cur <= prev:
+            published += (prev - start) // step + 1
+            start = cur
+    return published + (numbers[-1] - start) // step + 1
+
+
+def seq_spans(path: Path) -> dict[str, dict[str, int]]:
+    """Per bus key of a recording (exact bus records only): ``recorded`` messages, and for messages
+    with a sequence number ``published`` (last − first + 1 of each publisher's numbers: a restarted
+    publisher starts a new span) and ``missing`` (published − recorded)."""
+    from bus.messages import MessageError, decode
+    from omnitilt.recordings import RAW_ENCODING, RecordReader
+
+    seqs: dict[str, list[int]] = {}
+    counts: dict[str, int] = {}
+    for rec in RecordReader(path):
+        if rec.message_encoding != RAW_ENCODING:
+            continue
+        counts[rec.topic] = counts.get(rec.topic, 0) + 1
+        try:
+            seq = getattr(decode(rec.data), "seq", None)
+        except MessageError:
+            continue
+        if isinstance(seq, int):
+            seqs.setdefault(rec.topic, []).append(seq)
+    out: dict[str, dict[str, int]] = {}
+    for key, n in sorted(counts.items()):
+        row = {"recorded": n}
+        numbers = seqs.get(key)
+        if numbers:
+            published = published_count(numbers)
+            row["published"] = published
+            row["missing"] = published - len(numbers)
+        out[key] = row
+    return out
+
+
+def live(
+    seconds: float, camera_every: int, scenario: str = "abdomen", keep: Path | None = None
+) -> dict[str, Any]:
+    """Record the whole system on the twin for ``seconds`` (see the module docstring); the file is
+    checked once the system has stopped, then removed (kept at ``keep`` when given)."""
+    from bus.messages import Command
+    from omnitilt.bench.system import _command, bring_to_tracking
+    from omnitilt.livesystem import LiveSystem
+
+    with tempfile.TemporaryDirectory(prefix="omnitilt-bench-record-") as d:
+        with LiveSystem(["--scenario", scenario]) as system:
+            workflow = bring_to_tracking(system, 20.0)
+            assert system.bus is not None
+            start = Command(
+                name="record_start", args={"name": "bench", "rgbd_every": camera_every}, issuer="bench"
+            )
+            reply = system.bus.request(start, timeout_s=10.0)
+            if not reply.accepted:
+                raise RuntimeError(f"record_start refused: {reply.reason}")
+            t0 = time.monotonic()
+            while (left := seconds - (time.monotonic() - t0)) > 0:
+                time.sleep(min(30.0, left))
+                print(
+                    f"  recording: {time.monotonic() - t0:.0f} of {seconds:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            info = dict(_command(system, "record_stop").data)
+            state = str(system.status().get("state", ""))
+            path = Path(shutil.move(info["path"], keep if keep is not None else Path(d)))
+        print(f"  checking {path} against the published sequence numbers", file=sys.stderr, flush=True)
+        size = path.stat().st_size
+        keys = seq_spans(path)
+    missing = sum(k.get("missing", 0) for k in keys.values())
+    return {
+        "scenario": scenario,
+        "seconds": seconds,
+        "camera_every": camera_every,
+        "workflow": workflow,
+        "final_state": state,
+        "bytes": size,
+        "mb_per_min": size / seconds * 60.0 / 1e6,
+        "recorder_dropped": info.get("dropped", 0),
+        "keys": keys,
+        "missing": missing,
+    }
+
+
+def live_report(r: dict[str, Any]) -> str:
+    lines = [
+        f"the whole system recorded for {r['seconds']:.0f} s ({r['scenario']}, state {r['final_state']}, "
+        f"one camera frame in {r['camera_every']} kept): {r['bytes'] / 1e9:.2f} GB, "
+        f"{r['mb_per_min']:.0f} MB per minute; the recorder dropped {r['recorder_dropped']}",
+        "",
+        f"{'key':<34} {'recorded':>9} {'published':>9} {'missing':>8}",
+    ]
+    for key, k in r["keys"].items():
+        pub = k.get("published")
+        lines.append(
+            f"{key:<34} {k['recorded']:>9} {'—' if pub is None else pub:>9} {k.get('missing', '—'):>8}"
+        )
+    lines.append(
+        f"\nmessages missing from the file: {r['missing']} (target 0: {'met' if r['missing'] == 0 else 'NOT met'})"
+    )
+    return "\n".join(lines)
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="omnitilt bench record", description=__doc__)
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds of full-rate traffic to write")
     parser.add_argument("--camera", default="848x480", help="depth image size WxH")
     parser.add_argument("--out", default=None, metavar="FILE", help="keep the written MCAP file here")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--live", action="store_true", help="record the whole system on the twin instead")
+    parser.add_argument(
+        "--camera-every", type=int, default=1, metavar="N", help="--live: keep one frame in N of each camera"
+    )
     args = parser.parse_args(argv)
+    if args.live:
+        r = live(args.seconds, args.camera_every, keep=Path(args.out) if args.out else None)
+        print(json.dumps(r, indent=2) if args.json else live_report(r))
+        return 0 if r["missing"] == 0 else 1
     try:
         w, h = (int(x) for x in args.camera.lower().split("x"))
     except ValueError:
