@@ -108,7 +108,8 @@ def background_priority() -> None:
     waited about 0.95 s on a CPU that real-time threads keep busy, runs that normal work for 50 ms
     ahead of *every* real-time thread of the CPU, the 1 kHz loops included. With the twin's rendering
     real-time as well, the real-time work filled a CPU under a CPU hog and the robot's state stopped
-    for 50 ms (2 of 5 contacts of 30 s with ``omnitilt bench contacts --hogs 1``; none with this).
+    for 50 ms (2 of 5 contacts of 30 s with ``omnitilt bench contacts --hogs 1``; with this 0 of 5,
+    and 2 of 20 contacts of 60 s against 19 of 20 before).
     Shown on one CPU by a SCHED_FIFO 60 thread at 1 kHz beside a SCHED_FIFO 1 busy thread and a normal
     busy thread: 5 gaps of 53–55 ms in 5 s, none without the normal one."""
     try:
