@@ -160,4 +160,7 @@ def test_zz_a_clean_stop_removes_the_credentials_and_leaves_no_shared_memory(sys
     system.__exit__(None, None, None)
     assert system.proc is not None and system.proc.returncode == 0, "\n".join(system.lines()[-20:])
     assert not directory.exists()
-    assert _orphaned(during) == [], "shared-memory segments of the run were left behind"
+    stubborn = [line for line in system.lines() if "still running" in line]  # a child the launcher killed
+    assert _orphaned(during) == [], (
+        f"shared-memory segments of the run were left behind; {stubborn or 'no child was killed'}"
+    )
