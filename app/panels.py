@@ -402,7 +402,7 @@ class ClientPanel:
             self._widgets = {}
 
 
-def calibration_html(calibration: Any) -> str:
+def calibration_html(calibration: Calibration) -> str:
     """The calibration line (and its warning, in red) as HTML: the console's wrist calibration file,
     its procedure and age. The connected cameras' serials are not on the bus (the frames carry the
     camera id only), so the serial warning has nothing to compare yet."""

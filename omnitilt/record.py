@@ -87,7 +87,7 @@ def main(argv: list[str]) -> int:
         default=None,
         metavar="N",
         help="keep one frame in N of each camera (default: the backend's, 10; 1 keeps every frame, "
-        "as a lockstep replay needs; about 1 GB a minute at 424x240)",
+        "as a lockstep replay needs: 1.5-2.2 GB a minute of the whole twin system, omnitilt bench record --live)",
     )
     sub.add_parser("stop", help="stop recording and finish the file")
     sub.add_parser("status", help="whether a recording runs, its file, counts and drops")

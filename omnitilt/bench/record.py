@@ -215,8 +215,8 @@ def published_count(numbers: list[int]) -> int:
 
 def seq_spans(path: Path) -> dict[str, dict[str, int]]:
     """Per bus key of a recording (exact bus records only): ``recorded`` messages, and for messages
-    with a sequence number ``published`` (last − first + 1 of each publisher's numbers: a restarted
-    publisher starts a new span) and ``missing`` (published − recorded)."""
+    with a sequence number ``published`` (:func:`published_count` of their numbers) and ``missing``
+    (published − recorded)."""
     from bus.messages import MessageError, decode
     from omnitilt.recordings import RAW_ENCODING, RecordReader
 
